@@ -1,0 +1,358 @@
+"""One YAML schema for every khe-stage configuration file, owned by the code.
+
+`load(path)` reads a file, fills defaults and validates it against `SCHEMA`; any unknown key,
+wrong type, out-of-range value or missing required key is refused with a `ConfigError` that names
+the file, the key path (``daemon.period_s``) and what was expected.  Relative paths are resolved
+against the directory of the config file.  `describe()` prints every key with its unit and default
+(the README's configuration reference is generated from it).
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .errors import UserError
+
+
+class ConfigError(UserError):
+    """A configuration that does not match the schema."""
+
+
+_REQUIRED = object()
+
+
+@dataclass
+class Key:
+    """One leaf of the schema: its type, default, bounds and documentation."""
+
+    type: str  # float | int | bool | str | path | floats | matrix | address | any-of choices
+    doc: str
+    default: Any = _REQUIRED
+    unit: str = ""
+    min: float | None = None
+    max: float | None = None
+    choices: tuple = ()
+    length: int | None = None  # for floats
+    nullable: bool = False
+
+
+@dataclass
+class Section:
+    keys: dict
+    doc: str = ""
+    optional: bool = False  # an optional section may be absent entirely (then it is None)
+    open: bool = False  # accepts any keys (driver-specific blocks are validated by the driver)
+
+
+def _stage_section() -> Section:
+    return Section(
+        {
+            "K": Key("float", "true plant gain of P(s) = K/(s(s+a))", 28.288, "m/(A·s²)", min=0),
+            "a": Key("float", "true plant pole of P(s)", 34.0, "1/s", min=0),
+            "coulomb_friction_amperes": Key("float", "Coulomb friction, as an equivalent current", 0.05, "A", min=0),
+            "static_friction_amperes": Key("float", "break-away (static) friction; at least the Coulomb value", 0.06, "A", min=0),
+            "viscous_friction_amperes_per_mps": Key("float", "viscous friction beyond the model's a", 0.0, "A/(m/s)", min=0),
+            "load_disturbance_amperes": Key("float", "constant load disturbance d (enters as −B_p d)", 0.0, "A"),
+            "initial_position_m": Key("float", "stage position at start", 0.0, "m"),
+            "travel_m": Key("float", "travel between the end stops, centred on 0", 1.25, "m", min=0),
+            "counts_per_rev": Key("int", "encoder counts per motor revolution (after ×4)", 67108864, "counts", min=1),
+            "lead_m": Key("float", "ball-screw lead", 0.010, "m/rev", min=0),
+            "max_current_amperes": Key("float", "amplifier current limit", 3.6, "A", min=0),
+            "amperes_per_volt": Key("float", "amplifier scale: current per volt of DA command", 0.45, "A/V", min=0),
+            "da_range_volts": Key("float", "DA bipolar range ±V", 10.0, "V", min=0),
+            "da_bits": Key("int", "DA resolution", 16, "bits", min=1, max=32),
+            "substeps": Key("int", "integration substeps per period", 20, min=1, max=10000),
+            "seed": Key("int", "seed of the encoder noise generator", 1),
+            "encoder_noise_counts": Key("float", "standard deviation of encoder read noise", 0.0, "counts", min=0),
+        },
+        "the simulated stage (driver 'sim', and the CAN test drive)",
+    )
+
+
+SCHEMA = Section(
+    {
+        "controller": Section(
+            {
+                "kind": Key("str", "controller structure", "dob_pid", choices=("dob_pid", "pid")),
+                "Ts": Key("float", "sampling period T_s", 0.01, "s", min=1e-4, max=1.0),
+                "gains": Section(
+                    {
+                        "Kp": Key("float", "proportional gain", 12.0, "A/m"),
+                        "Ki": Key("float", "integral gain", 0.25, "A/(m·s)"),
+                        "Kd": Key("float", "derivative gain", 0.030, "A·s/m"),
+                    }
+                ),
+                "observer": Section(
+                    {
+                        "Lx": Key("floats", "DOB state-estimate gain L_x", [2.7118, 199.28], length=2),
+                        "Ld": Key("float", "DOB disturbance gain L_d", -380.4456),
+                    },
+                    "DOB gains (dob_pid only)",
+                ),
+            },
+            "the controller design, from which Φ is built",
+        ),
+        "plant": Section(
+            {
+                "K": Key("float", "design model gain of P(s) = K/(s(s+a)); ignored when Ap is given", 28.288, "m/(A·s²)", min=0),
+                "a": Key("float", "design model pole; ignored when Ap is given", 34.0, "1/s", min=0),
+                "Ap": Key("matrix", "discrete A_p (2×2); when given, K and a are not used", None, nullable=True),
+                "Bp": Key("floats", "discrete B_p", None, length=2, nullable=True),
+                "Cp": Key("floats", "discrete C_p", [1.0, 0.0], length=2),
+            },
+            "the design model of the stage (input A, output m)",
+        ),
+        "crypto": Section(
+            {
+                "gamma_phi": Key("float", "quantization gain γΦ", 1e15, min=0),
+                "gamma_xi": Key("float", "quantization gain γξ", 1e16, min=0),
+                "xi_bounds": Key("floats", "bound on |ξ_j| per component (overflow check and run-time bounds)", None, nullable=True),
+                "u_bound_amperes": Key("float", "decoded |ǔ| above this is treated like ⊥", 10.0, "A", min=0),
+            },
+            "encoding and the overflow guarantee",
+        ),
+        "keys": Section(
+            {
+                "public": Key("path", "public key file", "keys/pk.json"),
+                "decryption": Key("path", "decryption key file (plant only; the controller refuses to start if set there)", None, nullable=True),
+                "homomorphic": Key("path", "homomorphic-operation key file (controller only)", None, nullable=True),
+                "enc_phi": Key("path", "Enc(Φ̄) file", "keys/phi.enc.json"),
+                "bits": Key("int", "key length for keys generated by 'khe-stage run'", 120, "bits", min=16, max=4096),
+            }
+        ),
+        "transport": Section(
+            {
+                "address": Key("address", "controller address: unix:PATH or tcp:HOST:PORT", "unix:/run/khe-stage/controller.sock"),
+                "max_frame_bytes": Key("int", "hard cap on one frame", 1 << 20, "bytes", min=1024, max=1 << 26),
+            }
+        ),
+        "daemon": Section(
+            {
+                "reply_deadline_s": Key("float", "latest arrival of the u-row reply after the cycle start", 0.006, "s", min=1e-4),
+                "on_fault": Key("str", "after a fault: resume on the next valid reply, or latch at 0 A until re-armed", "resume", choices=("resume", "latch")),
+                "reconnect_initial_s": Key("float", "first reconnect back-off", 0.02, "s", min=0.001),
+                "reconnect_max_s": Key("float", "largest reconnect back-off", 1.0, "s", min=0.001),
+                "ignore_detection": Key("bool", "EXPERIMENT ONLY: actuate falsified values instead of 0 A", False),
+                "consistency_check": Key("bool", "plant-side check Dec(Ψ̄) = Φ̄·ξ̄ (catches substitution and replay)", False),
+                "log_csv": Key("path", "per-cycle log file", None, nullable=True),
+                "realtime": Section(
+                    {
+                        "required": Key("bool", "stop if a realtime setting is refused (else warn)", False),
+                        "priority": Key("int", "SCHED_FIFO priority, 0 = leave the scheduler alone", 0, min=0, max=99),
+                        "cpus": Key("floats", "CPU affinity (list of CPU numbers), empty = all", []),
+                        "mlockall": Key("bool", "lock the process's memory", False),
+                        "gc_freeze": Key("bool", "freeze the garbage collector while the loop runs", True),
+                    }
+                ),
+            },
+            "the plant-side loop",
+        ),
+        "metrics": Section(
+            {
+                "enabled": Key("bool", "serve Prometheus metrics", False),
+                "address": Key("str", "listen address", "127.0.0.1"),
+                "daemon_port": Key("int", "daemon's metrics port", 9108, min=0, max=65535),
+                "controller_port": Key("int", "controller's metrics port", 9109, min=0, max=65535),
+            }
+        ),
+        "reference": Section(
+            {
+                "profile": Key("str", "reference r(t): 'paper' (0, 0.05, 0.10, 0.05, 0 m every 2 s) or 'steps'", "paper", choices=("paper", "steps", "zero")),
+                "steps": Key("matrix", "for 'steps': [[t_s, r_m], ...], r held from each t", None, nullable=True),
+                "duration_s": Key("float", "run length", 10.0, "s", min=0.01),
+            }
+        ),
+        "driver": Section(
+            {
+                "name": Key("str", "back end: sim, pex, can (or a registered lab driver)", "sim"),
+                "sim": _stage_section(),
+                "pex": Section({}, "Interface PEX boards (see README)", optional=True, open=True),
+                "can": Section({}, "CANopen CiA 402 drive (see README)", optional=True, open=True),
+            }
+        ),
+        "attack": Section(
+            {
+                "component": Key("floats", "[i, j, θ] (1-based) of Enc(Φ̄_ij^θ)", None, length=3),
+                "lam": Key("int", "factor λ multiplying ε", 2, min=1),
+                "t0_s": Key("float", "attack window start", 5.0, "s", min=0),
+                "t1_s": Key("float", "attack window end (exclusive)", 10.0, "s", min=0),
+            },
+            "parameter falsification scenario",
+            optional=True,
+        ),
+    }
+)
+
+
+def _fail(src: str, path: str, msg: str):
+    raise ConfigError(f"{src}: {path or '<top level>'}: {msg}")
+
+
+def _check_leaf(key: Key, value, src: str, path: str, base: Path):
+    if value is None:
+        if key.nullable:
+            return None
+        _fail(src, path, f"is required ({key.doc})")
+    t = key.type
+    if t == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            if isinstance(value, str):
+                try:
+                    value = float(value)
+                except ValueError:
+                    _fail(src, path, f"expected a number, got {value!r}")
+            else:
+                _fail(src, path, f"expected a number, got {type(value).__name__} {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            _fail(src, path, f"expected a finite number, got {value!r}")
+    elif t == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            _fail(src, path, f"expected an integer, got {type(value).__name__} {value!r}")
+    elif t == "bool":
+        if not isinstance(value, bool):
+            _fail(src, path, f"expected true or false, got {value!r}")
+    elif t in ("str", "address", "path"):
+        if not isinstance(value, str) or not value:
+            _fail(src, path, f"expected a non-empty string, got {value!r}")
+        if t == "address" and not (value.startswith("unix:") or value.startswith("tcp:")):
+            _fail(src, path, f"expected unix:PATH or tcp:HOST:PORT, got {value!r}")
+        if t == "path":
+            value = str((base / value) if not Path(value).is_absolute() else Path(value))
+    elif t == "floats":
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+            _fail(src, path, f"expected a list of numbers, got {value!r}")
+        if key.length is not None and len(value) != key.length:
+            _fail(src, path, f"expected {key.length} numbers, got {len(value)}")
+        value = [float(v) for v in value]
+    elif t == "matrix":
+        if not isinstance(value, list) or not value or any(not isinstance(r, list) for r in value):
+            _fail(src, path, f"expected a list of rows, got {value!r}")
+        if len({len(r) for r in value}) != 1 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for r in value for v in r):
+            _fail(src, path, "expected rows of numbers, all of the same length")
+        value = [[float(v) for v in r] for r in value]
+    if key.choices and value not in key.choices:
+        _fail(src, path, f"expected one of {', '.join(map(str, key.choices))}, got {value!r}")
+    if key.min is not None and t in ("float", "int") and value < key.min:
+        _fail(src, path, f"must be ≥ {key.min}{' ' + key.unit if key.unit else ''}, got {value}")
+    if key.max is not None and t in ("float", "int") and value > key.max:
+        _fail(src, path, f"must be ≤ {key.max}{' ' + key.unit if key.unit else ''}, got {value}")
+    return value
+
+
+def _validate(section: Section, data, src: str, path: str, base: Path) -> dict:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        _fail(src, path, f"expected a mapping, got {type(data).__name__}")
+    if section.open:
+        return copy.deepcopy(data)
+    out = {}
+    unknown = set(data) - set(section.keys)
+    if unknown:
+        name = sorted(map(str, unknown))[0]
+        _fail(src, f"{path}.{name}" if path else name, f"unknown key (expected one of: {', '.join(section.keys)})")
+    for name, spec in section.keys.items():
+        sub = f"{path}.{name}" if path else name
+        if isinstance(spec, Section):
+            if spec.optional and name not in data:
+                out[name] = None
+            else:
+                out[name] = _validate(spec, data.get(name), src, sub, base)
+        elif name in data:
+            out[name] = _check_leaf(spec, data[name], src, sub, base)
+        elif spec.default is _REQUIRED:
+            _fail(src, sub, f"is required ({spec.doc})")
+        else:
+            out[name] = _check_leaf(spec, copy.deepcopy(spec.default), src, sub, base) if spec.default is not None else None
+    return out
+
+
+def validate(data, src: str = "<config>", base: Path | str = ".") -> dict:
+    """Validate a parsed document; return it complete with defaults."""
+    cfg = _validate(SCHEMA, data, src, "", Path(base))
+    _cross_checks(cfg, src)
+    return cfg
+
+
+def _cross_checks(cfg: dict, src: str) -> None:
+    st = cfg["driver"]["sim"]
+    if st["static_friction_amperes"] < st["coulomb_friction_amperes"]:
+        _fail(src, "driver.sim.static_friction_amperes", "must be at least driver.sim.coulomb_friction_amperes")
+    if cfg["daemon"]["reply_deadline_s"] >= cfg["controller"]["Ts"]:
+        _fail(src, "daemon.reply_deadline_s", f"must be shorter than the period controller.Ts ({cfg['controller']['Ts']} s)")
+    p = cfg["plant"]
+    if (p["Ap"] is None) != (p["Bp"] is None):
+        _fail(src, "plant.Ap" if p["Ap"] is None else "plant.Bp", "Ap and Bp go together")
+    if p["Ap"] is not None and (len(p["Ap"]) != 2 or len(p["Ap"][0]) != 2):
+        _fail(src, "plant.Ap", "expected a 2×2 matrix")
+    if cfg["reference"]["profile"] == "steps" and not cfg["reference"]["steps"]:
+        _fail(src, "reference.steps", "is required when reference.profile is 'steps'")
+    n_xi = 7 if cfg["controller"]["kind"] == "dob_pid" else 4
+    b = cfg["crypto"]["xi_bounds"]
+    if b is not None and len(b) != n_xi:
+        _fail(src, "crypto.xi_bounds", f"expected {n_xi} bounds for controller.kind {cfg['controller']['kind']}, got {len(b)}")
+    a = cfg.get("attack")
+    if a is not None:
+        if a["component"] is None:
+            _fail(src, "attack.component", "is required ([i, j, θ])")
+        if a["t1_s"] <= a["t0_s"]:
+            _fail(src, "attack.t1_s", "must be later than attack.t0_s")
+
+
+def load(path) -> dict:
+    """Read and validate a YAML config file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    cfg = validate(data, str(path), path.parent)
+    cfg["_source"] = str(path)
+    return cfg
+
+
+def default_xi_bounds(kind: str) -> list[float]:
+    """Bounds on |ξ| used when crypto.xi_bounds is not given (metres, m·s, m/s, amperes)."""
+    # e, w, x̂p1 (m), x̂p2 (m/s), d̂ (A), r (m), y (m): generous for a 1.25 m stage.
+    return [2.0, 20.0, 2.0, 10.0, 20.0, 2.0, 2.0] if kind == "dob_pid" else [2.0, 20.0, 2.0, 2.0]
+
+
+def xi_bounds(cfg: dict) -> list[float]:
+    return cfg["crypto"]["xi_bounds"] or default_xi_bounds(cfg["controller"]["kind"])
+
+
+def controller_design(cfg: dict):
+    """The ControllerDesign of a validated config (one code path: design.build)."""
+    from . import design
+
+    c = cfg["controller"]
+    return design.build(c["kind"], c["Ts"], cfg["plant"], c["gains"], c["observer"])
+
+
+def describe() -> str:
+    """Markdown table of every key: path, type, unit, default, meaning."""
+    rows = ["| key | type | unit | default | meaning |", "| --- | --- | --- | --- | --- |"]
+
+    def walk(section: Section, prefix: str):
+        for name, spec in section.keys.items():
+            path = f"{prefix}.{name}" if prefix else name
+            if isinstance(spec, Section):
+                if spec.open:
+                    rows.append(f"| `{path}` | mapping | | | {spec.doc} |")
+                walk(spec, path)
+            else:
+                default = "required" if spec.default is _REQUIRED else ("—" if spec.default is None else f"`{spec.default}`")
+                rows.append(f"| `{path}` | {spec.type} | {spec.unit} | {default} | {spec.doc} |")
+
+    walk(SCHEMA, "")
+    return "\n".join(rows)

@@ -1,0 +1,243 @@
+"""The optimised KHE path: the same scheme as `khe_textbook`, arranged for a 10 ms loop.
+
+Every function here gives the same plaintexts as the oracle and produces ciphertexts whose tags
+the oracle's Dec and Eval accept (`tests/test_khe_fast.py`).  What changes is where work happens:
+
+1. **Randomizers ahead of time.**  Enc and Eval only use ω through g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω,
+   s̃1^ω.  `randomizers(n)` computes them in idle time; the online step is a few multiplications.
+   Enc's tag base (s̃0 s̃1^δ)^ω becomes s̃0^ω · (s̃1^ω)^δ: one exponentiation, since δ depends on
+   the ciphertext and cannot be precomputed.
+2. **Tag bases.**  For a ciphertext c verified with sk_h, T0(c) = x0^k̃00 x1^k̃01 and
+   T1(c) = x0^k̃10 x1^k̃11, and its tag is f(T0 · T1^δ).  Eval's output has x0 = x10 x20 g0^ω,
+   x1 = x11 x21 g1^ω, so its bases are T0 = T0(c1) T0(c2) s̃0^ω and T1 = T1(c1) T1(c2) s̃1^ω:
+   the output tag costs one exponentiation (T1^δ) instead of two full ones.
+3. **Verify once.**  An input is verified once (`verify`) and the result (`Verified`, holding the
+   tag bases) is reused for every product it enters: Enc(ξ̄_j) enters six products a period,
+   Enc(Φ̄_ij) enters one product every period.
+4. **Left operand folded into the randomizer** (`prepare`): for a fixed, verified left operand
+   (an Enc(Φ̄) component), x10·g0^ω, ε1·s^ω, ... are formed offline, leaving two multiplications
+   per component online.
+5. **Batched exponentiations** with gmpy2 (`powmod_base_list`) where one exponent serves many
+   bases (Dec's k0, k1, k̂0, k̂1; the tag-base exponents), and π^(−1) computed directly as
+   x0^(q−k0) x1^(q−k1) (elements of G have order q), saving the modular inversion.
+
+Membership in G is checked with gmpy2.legendre (same answer as Euler's criterion, far cheaper).
+"""
+from __future__ import annotations
+
+import hmac
+import secrets
+from typing import NamedTuple, Sequence
+
+import gmpy2
+from gmpy2 import mpz
+
+from .khe_types import BOTTOM, ETA_BYTES, F_DOMAIN, GAMMA_DOMAIN, Ciphertext, DecryptionKey, HomomorphicKey, PublicKey
+
+_sha256 = __import__("hashlib").sha256
+
+
+class Randomizer(NamedTuple):
+    """(g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω, s̃1^ω) for one fresh ω; used once, never reused."""
+
+    r0: mpz
+    r1: mpz
+    rs: mpz
+    rs_hat: mpz
+    rt0: mpz
+    rt1: mpz
+
+
+class Verified(NamedTuple):
+    """A ciphertext whose η has been checked with sk_h, with its tag bases T0, T1."""
+
+    c: Ciphertext
+    t0: mpz
+    t1: mpz
+
+
+class Prepared(NamedTuple):
+    """A verified left operand combined with a randomizer: the offline half of one Eval."""
+
+    source: Ciphertext  # the exact ciphertext this was prepared from (to detect later tampering)
+    x0: mpz
+    x1: mpz
+    eps: mpz
+    pi_hat: mpz
+    t0: mpz
+    t1: mpz
+
+
+class FastKHE:
+    """Enc / Eval / Dec of one key set.  Give ``skh`` for Eval, ``skd`` for Dec (it implies skh)."""
+
+    def __init__(self, pk: PublicKey, skh: HomomorphicKey | None = None, skd: DecryptionKey | None = None):
+        self.pk = pk
+        self.p = mpz(pk.p)
+        self.q = mpz(pk.q)
+        self.width = pk.width
+        self._bases = [mpz(v) for v in (pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1)]
+        if skd is not None:
+            skh = skd.homomorphic_key
+            self._k_hat = (mpz(skd.k_hat0), mpz(skd.k_hat1))
+            # π^(−1) = x0^(−k0) x1^(−k1) = x0^(q−k0) x1^(q−k1) in a group of order q.
+            self._k_inv = ((self.q - skd.k0) % self.q, (self.q - skd.k1) % self.q)
+        self._has_skd = skd is not None
+        if skh is not None:
+            self._kt = tuple(mpz(v) for v in (skh.k_tilde00, skh.k_tilde01, skh.k_tilde10, skh.k_tilde11))
+        self._has_skh = skh is not None
+
+    def __repr__(self) -> str:
+        return f"FastKHE(bits={self.pk.bits}, eval={self._has_skh}, dec={self._has_skd})"
+
+    # ---- hashing, byte-for-byte the same as khe_types.gamma_hash / f_hash -------------------
+    def _gamma(self, x0, x1, eps, pi_hat) -> mpz:
+        w8 = 8 * self.width
+        packed = ((((x0 << w8) | x1) << w8 | eps) << w8) | pi_hat
+        digest = _sha256(GAMMA_DOMAIN + int(packed).to_bytes(4 * self.width, "big")).digest()
+        return mpz(int.from_bytes(digest, "big")) % self.q
+
+    def _f(self, z) -> bytes:
+        return _sha256(F_DOMAIN + int(z).to_bytes(self.width, "big")).digest()
+
+    # ---- shape checks ------------------------------------------------------------------------
+    def _in_group(self, x) -> bool:
+        return 1 <= x < self.p and gmpy2.legendre(x, self.p) == 1
+
+    def well_formed(self, c) -> bool:
+        try:
+            x0, x1, eps, pi_hat, eta = c
+            return (
+                isinstance(eta, (bytes, bytearray))
+                and len(eta) == ETA_BYTES
+                and self._in_group(x0)
+                and self._in_group(x1)
+                and self._in_group(eps)
+                and self._in_group(pi_hat)
+            )
+        except (TypeError, ValueError):
+            return False
+
+    # ---- randomizers (offline) ------------------------------------------------------------
+    def randomizers(self, n: int) -> list[Randomizer]:
+        """n fresh randomizers; 6 exponentiations each, meant for idle time."""
+        q, p = int(self.q), self.p
+        out = []
+        for _ in range(n):
+            w = mpz(secrets.randbelow(q))
+            out.append(Randomizer(*[gmpy2.powmod(b, w, p) for b in self._bases]))
+        return out
+
+    def randomizer_from_omega(self, omega: int) -> Randomizer:
+        """The randomizer of a given ω (for equality tests against the oracle only)."""
+        return Randomizer(*[gmpy2.powmod(b, mpz(omega), self.p) for b in self._bases])
+
+    # ---- Enc ---------------------------------------------------------------------------------
+    def enc(self, m, rnd: Randomizer) -> Ciphertext:
+        """Enc with a precomputed randomizer: one exponentiation online.  m must lie in G."""
+        p = self.p
+        eps = mpz(m) * rnd.rs % p
+        delta = self._gamma(rnd.r0, rnd.r1, eps, rnd.rs_hat)
+        eta = self._f(rnd.rt0 * gmpy2.powmod(rnd.rt1, delta, p) % p)
+        return Ciphertext(rnd.r0, rnd.r1, eps, rnd.rs_hat, eta)
+
+    # ---- verification with sk_h --------------------------------------------------------------
+    def verify_many(self, cts: Sequence) -> list:
+        """For each ciphertext, a `Verified` (tag correct) or ⊥ (malformed or tag wrong)."""
+        if not self._has_skh:
+            raise PermissionError("this key holder has no homomorphic-operation key")
+        p = self.p
+        kt00, kt01, kt10, kt11 = self._kt
+        out: list = [BOTTOM] * len(cts)
+        idx = [i for i, c in enumerate(cts) if self.well_formed(c)]
+        if not idx:
+            return out
+        x0s = [mpz(cts[i][0]) for i in idx]
+        x1s = [mpz(cts[i][1]) for i in idx]
+        a00 = gmpy2.powmod_base_list(x0s, kt00, p)
+        a01 = gmpy2.powmod_base_list(x1s, kt01, p)
+        a10 = gmpy2.powmod_base_list(x0s, kt10, p)
+        a11 = gmpy2.powmod_base_list(x1s, kt11, p)
+        for k, i in enumerate(idx):
+            x0, x1, eps, pi_hat, eta = cts[i]
+            t0 = a00[k] * a01[k] % p
+            t1 = a10[k] * a11[k] % p
+            delta = self._gamma(x0s[k], x1s[k], mpz(eps), mpz(pi_hat))
+            if hmac.compare_digest(bytes(eta), self._f(t0 * gmpy2.powmod(t1, delta, p) % p)):
+                out[i] = Verified(Ciphertext(x0s[k], x1s[k], mpz(eps), mpz(pi_hat), bytes(eta)), t0, t1)
+        return out
+
+    def verify(self, c):
+        return self.verify_many([c])[0]
+
+    # ---- Eval --------------------------------------------------------------------------------
+    def prepare(self, left: Verified, rnd: Randomizer) -> Prepared:
+        """Offline half of Eval(left, ·): fold the left operand into a randomizer."""
+        p = self.p
+        c = left.c
+        return Prepared(
+            c,
+            c.x0 * rnd.r0 % p,
+            c.x1 * rnd.r1 % p,
+            c.eps * rnd.rs % p,
+            c.pi_hat * rnd.rs_hat % p,
+            left.t0 * rnd.rt0 % p,
+            left.t1 * rnd.rt1 % p,
+        )
+
+    def eval_prepared(self, prep: Prepared, right: Verified) -> Ciphertext:
+        """Online half of Eval: the product ciphertext with a fresh tag (one exponentiation)."""
+        p = self.p
+        c = right.c
+        x0 = prep.x0 * c.x0 % p
+        x1 = prep.x1 * c.x1 % p
+        eps = prep.eps * c.eps % p
+        pi_hat = prep.pi_hat * c.pi_hat % p
+        delta = self._gamma(x0, x1, eps, pi_hat)
+        t1 = prep.t1 * right.t1 % p
+        eta = self._f(prep.t0 * right.t0 % p * gmpy2.powmod(t1, delta, p) % p)
+        return Ciphertext(x0, x1, eps, pi_hat, eta)
+
+    def eval_(self, left: Verified, right: Verified, rnd: Randomizer) -> Ciphertext:
+        """Eval of two verified inputs (verification is `verify`; a failed one is ⊥ there)."""
+        return self.eval_prepared(self.prepare(left, rnd), right)
+
+    # ---- Dec ---------------------------------------------------------------------------------
+    def dec_many(self, cts: Sequence) -> list:
+        """Dec of each ciphertext: the plaintext (an mpz in G) or ⊥, in input order."""
+        if not self._has_skd:
+            raise PermissionError("this key holder has no decryption key")
+        p, q = self.p, self.q
+        kt00, kt01, kt10, kt11 = self._kt
+        out: list = [BOTTOM] * len(cts)
+        idx = [i for i, c in enumerate(cts) if self.well_formed(c)]
+        if not idx:
+            return out
+        x0s = [mpz(cts[i][0]) for i in idx]
+        x1s = [mpz(cts[i][1]) for i in idx]
+        ph0 = gmpy2.powmod_base_list(x0s, self._k_hat[0], p)
+        ph1 = gmpy2.powmod_base_list(x1s, self._k_hat[1], p)
+        good = []
+        for k, i in enumerate(idx):
+            x0, x1, eps, pi_hat, eta = cts[i]
+            if ph0[k] * ph1[k] % p != pi_hat:
+                continue
+            delta = self._gamma(x0s[k], x1s[k], mpz(eps), mpz(pi_hat))
+            e0 = (kt00 + delta * kt10) % q
+            e1 = (kt01 + delta * kt11) % q
+            z = gmpy2.powmod(x0s[k], e0, p) * gmpy2.powmod(x1s[k], e1, p) % p
+            if hmac.compare_digest(bytes(eta), self._f(z)):
+                good.append(k)
+        if not good:
+            return out
+        gx0 = [x0s[k] for k in good]
+        gx1 = [x1s[k] for k in good]
+        inv0 = gmpy2.powmod_base_list(gx0, self._k_inv[0], p)
+        inv1 = gmpy2.powmod_base_list(gx1, self._k_inv[1], p)
+        for n, k in enumerate(good):
+            i = idx[k]
+            out[i] = mpz(cts[i][2]) * inv0[n] % p * inv1[n] % p
+        return out
+
+    def dec(self, c):
+        return self.dec_many([c])[0]

@@ -1,0 +1,28 @@
+"""The benchmark command prints the numbers it promises (values are not asserted: timing varies)."""
+import json
+import subprocess
+import sys
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "bench", *args], capture_output=True, text=True, check=True)
+
+
+def test_bench_json_has_every_phase_for_both_implementations():
+    r = json.loads(run("--bits", "40", "--trials", "3", "--json").stdout)
+    assert r["bits"] == 40 and r["trials"] == 3
+    for impl in ("textbook", "optimized"):
+        for phase in ("enc_ms", "eval_ms", "dec_ms", "total_ms"):
+            s = r[impl][phase]
+            assert 0 < s["min"] <= s["median"] <= s["max"]
+    assert r["optimized"]["offline_ms"]["median"] > 0
+    assert "offline_ms" not in r["textbook"]
+
+
+def test_bench_sweep_with_plot(tmp_path):
+    png = tmp_path / "time.png"
+    out = run("--bits", "40:60:20", "--trials", "2", "--json", "--plot", str(png))
+    rows = json.loads(out.stdout)
+    assert [r["bits"] for r in rows] == [40, 60]
+    assert "40 bits" in out.stderr and "60 bits" in out.stderr  # progress while it runs
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1,0 +1,176 @@
+"""ψ̌ = Dcd(Dec+(Eval(Enc(Φ̄), Enc(ξ̄)))) against plaintext Φξ and between the two implementations."""
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from khe_stage.daemon import encrypted_product as ep
+from khe_stage.daemon import khe_textbook as T
+from khe_stage.daemon.design import PAPER_PHI
+from khe_stage.daemon.khe_types import BOTTOM
+
+GP, GX = 10**15, 10**16
+
+
+@pytest.fixture(scope="module")
+def paper_setup(keyset):
+    pk, skd, skh = keyset
+    enc_phi = ep.encrypt_matrix(pk, PAPER_PHI, GP)
+    return pk, skd, skh, enc_phi
+
+
+def run_fast(pk, skd, skh, enc_phi, xi, rows=None):
+    plant = ep.PlantCrypto(pk, skd, GP, GX, len(xi))
+    engine = ep.ControllerEngine(pk, skh, enc_phi)
+    engine.refill()
+    enc_xi = plant.encrypt_xi(xi)
+    vxi = engine.verify_xi(enc_xi)
+    psi = {i: engine.evaluate_row(i, vxi) for i in (rows or range(engine.m))}
+    return plant.dec_plus(psi), enc_xi, psi, engine, plant
+
+
+xis = st.lists(st.floats(min_value=-1.0, max_value=1.0, allow_nan=False), min_size=7, max_size=7)
+
+
+@settings(max_examples=15, deadline=None)
+@given(xi=xis)
+def test_paper_phi_encrypted_matches_plaintext_within_the_quantization_bound(paper_setup, xi):
+    pk, skd, skh, enc_phi = paper_setup
+    res, *_ = run_fast(pk, skd, skh, enc_phi, xi)
+    assert res.ok
+    exact = np.array(PAPER_PHI) @ np.array(xi)
+    bound = ep.quantization_bound(PAPER_PHI, xi, GP, GX)
+    for i in range(6):
+        # quantization, plus the float rounding of the plaintext product itself
+        assert abs(res.values[i] - exact[i]) <= bound[i] + 1e-15 * (1 + abs(exact[i])) * 8
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    phi=st.lists(st.lists(st.floats(min_value=-500, max_value=500, allow_nan=False), min_size=3, max_size=3), min_size=2, max_size=4),
+    xi=st.lists(st.floats(min_value=-10, max_value=10, allow_nan=False), min_size=3, max_size=3),
+)
+def test_random_phi_and_xi(keyset, phi, xi):
+    pk, skd, skh = keyset
+    ep.check_overflow(pk.q, phi, 10**8, 10**8, [10.0] * 3)  # this configuration cannot overflow
+    enc_phi = ep.encrypt_matrix(pk, phi, 10**8)
+    plant = ep.PlantCrypto(pk, skd, 10**8, 10**8, 3)
+    engine = ep.ControllerEngine(pk, skh, enc_phi)
+    vxi = engine.verify_xi(plant.encrypt_xi(xi))
+    res = plant.dec_plus({i: engine.evaluate_row(i, vxi) for i in range(len(phi))})
+    exact = np.array(phi) @ np.array(xi)
+    bound = ep.quantization_bound(phi, xi, 10**8, 10**8)
+    for i in range(len(phi)):
+        assert abs(res.values[i] - exact[i]) <= bound[i] + 1e-12 * (1 + abs(exact[i]))
+
+
+def test_fast_and_textbook_decrypt_to_identical_values(paper_setup):
+    pk, skd, skh, enc_phi = paper_setup
+    xi = [0.003, -0.01, 0.05, -0.2, 0.07, 0.05, 0.047]
+    fast, enc_xi, psi_fast, *_ = run_fast(pk, skd, skh, enc_phi, xi)
+    psi_text = ep.eval_product_textbook(pk, skh, enc_phi.cts, enc_xi)
+    oracle = ep.dec_plus_textbook(pk, skd, psi_text, GP * GX)
+    assert fast.values == oracle.values and not fast.bottoms and not oracle.bottoms
+    # and the oracle's Dec+ accepts every product the optimised Eval made
+    assert ep.dec_plus_textbook(pk, skd, [psi_fast[i] for i in range(6)], GP * GX).values == oracle.values
+
+
+@pytest.mark.parametrize("i,j,t", [(6, 1, 2), (5, 5, 2), (1, 6, 1), (3, 7, 2)])
+def test_a_falsified_phi_component_is_named_by_eval(paper_setup, i, j, t):
+    pk, skd, skh, enc_phi = paper_setup
+    xi = [0.0] * 7
+    plant = ep.PlantCrypto(pk, skd, GP, GX, 7)
+    engine = ep.ControllerEngine(pk, skh, ep.EncryptedMatrix([list(r) for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
+    engine.refill()
+    engine.phi = [[list(pair) for pair in row] for row in engine.phi]
+    c = engine.phi[i - 1][j - 1][t - 1]
+    engine.phi[i - 1][j - 1][t - 1] = c._replace(eps=c.eps * 4 % pk.p)  # λ = 4 ∈ G
+    vxi = engine.verify_xi(plant.encrypt_xi(xi))
+    res = plant.dec_plus({r: engine.evaluate_row(r, vxi) for r in range(6)})
+    assert res.bottoms == [(i, j, t, "eval")]
+    assert res.values[i - 1] is None
+    assert all(res.values[r] is not None for r in range(6) if r != i - 1)
+    # and the textbook agrees on the component
+    psi = ep.eval_product_textbook(pk, skh, engine.phi, plant.encrypt_xi(xi))
+    assert ep.dec_plus_textbook(pk, skd, psi, GP * GX).bottoms == [(i, j, t, "eval")]
+
+
+def test_restoring_the_component_restores_the_product(paper_setup):
+    pk, skd, skh, enc_phi = paper_setup
+    engine = ep.ControllerEngine(pk, skh, ep.EncryptedMatrix([[list(p) for p in r] for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
+    plant = ep.PlantCrypto(pk, skd, GP, GX, 7)
+    good = engine.phi[4][4][1]
+    engine.phi[4][4][1] = good._replace(eps=good.eps * 9 % pk.p)
+    vxi = engine.verify_xi(plant.encrypt_xi([0.1] * 7))
+    assert plant.dec_plus({4: engine.evaluate_row(4, vxi)}).bottoms == [(5, 5, 2, "eval")]
+    engine.phi[4][4][1] = good
+    vxi = engine.verify_xi(plant.encrypt_xi([0.1] * 7))
+    assert plant.dec_plus({4: engine.evaluate_row(4, vxi)}).ok
+
+
+def test_a_falsified_psi_component_is_named_by_dec(paper_setup):
+    pk, skd, skh, enc_phi = paper_setup
+    res, enc_xi, psi, engine, plant = run_fast(pk, skd, skh, enc_phi, [0.01] * 7)
+    row = list(psi[5])
+    c = row[2][0]
+    row[2] = (c._replace(eps=c.eps * 4 % pk.p), row[2][1])
+    psi[5] = row
+    res = plant.dec_plus(psi)
+    assert res.bottoms == [(6, 3, 1, "dec")]
+
+
+def test_a_falsified_xi_component_fails_every_product_it_enters(paper_setup):
+    pk, skd, skh, enc_phi = paper_setup
+    plant = ep.PlantCrypto(pk, skd, GP, GX, 7)
+    engine = ep.ControllerEngine(pk, skh, enc_phi)
+    enc_xi = plant.encrypt_xi([0.02] * 7)
+    c = enc_xi[6][1]
+    enc_xi[6] = (enc_xi[6][0], c._replace(eps=c.eps * 4 % pk.p))
+    vxi = engine.verify_xi(enc_xi)
+    res = plant.dec_plus({i: engine.evaluate_row(i, vxi) for i in range(6)})
+    assert sorted(res.bottoms) == [(i, 7, 2, "eval") for i in range(1, 7)]
+
+
+def test_overflow_check_accepts_the_paper_and_names_the_breaking_component(keyset):
+    pk, _, _ = keyset
+    used = ep.check_overflow(pk.q, PAPER_PHI, GP, GX, [2.0] * 7)
+    assert 0 < used < 1
+    with pytest.raises(ep.OverflowRisk, match=r"Φ_53 · ξ_3"):
+        ep.check_overflow(pk.q, PAPER_PHI, GP, GX, [1.0, 1.0, 1e6, 1.0, 1.0, 1.0, 1.0])
+    with pytest.raises(ep.OverflowRisk, match="ξ_1"):
+        ep.check_overflow(2**50, PAPER_PHI, GP, GX, [1.0] * 7)
+
+
+def test_overflow_bound_is_tight(keyset):
+    # For a 40-bit key, find the largest bound the check accepts and show a value just past it wraps.
+    pk, skd, skh = T.gen(40)
+    phi = [[3.0]]
+    gp, gx = 10, 10
+    b = 1.0
+    while True:
+        try:
+            ep.check_overflow(pk.q, phi, gp, gx, [b * 2])
+            b *= 2
+        except ep.OverflowRisk:
+            break
+    enc_phi = ep.encrypt_matrix(pk, phi, gp)
+    plant = ep.PlantCrypto(pk, skd, gp, gx, 1)
+    engine = ep.ControllerEngine(pk, skh, enc_phi)
+    ok = plant.dec_plus({0: engine.evaluate_row(0, engine.verify_xi(plant.encrypt_xi([b])))})
+    assert ok.values[0] == pytest.approx(3.0 * b)
+    too_big = pk.q / (30 * 10) * 1.5  # z(Φ)·z(ξ) = 30 · 10·x > q
+    wrapped = plant.dec_plus({0: engine.evaluate_row(0, engine.verify_xi(plant.encrypt_xi([too_big])))})
+    assert wrapped.values[0] != pytest.approx(3.0 * too_big)
+
+
+def test_enc_phi_file_round_trip_and_key_set_check(tmp_path, paper_setup, small_keyset):
+    pk, skd, skh, enc_phi = paper_setup
+    path = tmp_path / "phi.enc.json"
+    enc_phi.save(path)
+    back = ep.EncryptedMatrix.load(path, pk)
+    assert back.cts == [[tuple(p) for p in r] for r in enc_phi.cts] and back.gamma == enc_phi.gamma
+    with pytest.raises(ValueError, match="key set"):
+        ep.EncryptedMatrix.load(path, small_keyset[0])
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="cannot load"):
+        ep.EncryptedMatrix.load(path, pk)

@@ -1,0 +1,95 @@
+"""The optimised path is the oracle, arranged differently: same inputs, same outputs."""
+import secrets
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from khe_stage.daemon import khe_textbook as T
+from khe_stage.daemon.khe_fast import FastKHE
+from khe_stage.daemon.khe_types import BOTTOM
+
+omegas = st.integers(min_value=0, max_value=2**130)
+
+
+def element(pk, k):
+    return pow(pk.g0, k % pk.q or 1, pk.p)
+
+
+@pytest.fixture(scope="module")
+def fast(keyset):
+    pk, skd, skh = keyset
+    return FastKHE(pk, skd=skd), FastKHE(pk, skh=skh)
+
+
+@settings(max_examples=30, deadline=None)
+@given(k=st.integers(min_value=1), w=omegas)
+def test_enc_with_the_same_omega_is_bit_identical(keyset, fast, k, w):
+    pk, _, _ = keyset
+    plant, _ = fast
+    w %= pk.q
+    m = element(pk, k)
+    assert plant.enc(m, plant.randomizer_from_omega(w)) == T.enc(pk, m, omega=w)
+
+
+@settings(max_examples=30, deadline=None)
+@given(a=st.integers(min_value=1), b=st.integers(min_value=1), w=omegas)
+def test_eval_with_the_same_omega_is_bit_identical(keyset, fast, a, b, w):
+    pk, _, skh = keyset
+    _, ctrl = fast
+    w %= pk.q
+    c1, c2 = T.enc(pk, element(pk, a)), T.enc(pk, element(pk, b))
+    v1, v2 = ctrl.verify_many([c1, c2])
+    assert ctrl.eval_(v1, v2, ctrl.randomizer_from_omega(w)) == T.eval_(pk, skh, c1, c2, omega=w)
+
+
+def test_fast_outputs_are_accepted_by_the_oracle(keyset, fast):
+    pk, skd, skh = keyset
+    plant, ctrl = fast
+    m1, m2 = element(pk, 123), element(pk, 456)
+    c1 = plant.enc(m1, plant.randomizers(1)[0])
+    c2 = plant.enc(m2, plant.randomizers(1)[0])
+    assert T.dec(pk, skd, c1) == m1
+    v1, v2 = ctrl.verify_many([c1, c2])
+    prod = ctrl.eval_(v1, v2, ctrl.randomizers(1)[0])
+    assert T.dec(pk, skd, prod) == m1 * m2 % pk.p
+    assert T.eval_(pk, skh, prod, c1) is not BOTTOM  # its tag is one the oracle's Eval accepts
+    assert plant.dec(prod) == m1 * m2 % pk.p
+
+
+def _variants(pk, c):
+    yield c
+    for name in ("x0", "x1", "eps", "pi_hat"):
+        lam = element(pk, secrets.randbelow(pk.q - 2) + 2)
+        yield c._replace(**{name: getattr(c, name) * lam % pk.p})
+        yield c._replace(**{name: pk.p - 1})
+        yield c._replace(**{name: 0})
+    yield c._replace(eta=bytes(32))
+    yield c._replace(eta=c.eta[:16])
+    yield "garbage"
+    yield None
+    yield (1, 2, 3)
+
+
+def test_dec_and_verify_agree_with_the_oracle_on_valid_falsified_and_malformed(keyset, fast):
+    pk, skd, skh = keyset
+    plant, ctrl = fast
+    base = [T.enc(pk, element(pk, k)) for k in (2, 3, 5)]
+    base.append(T.eval_(pk, skh, base[0], base[1]))
+    cases = [v for c in base for v in _variants(pk, c)]
+    fast_plain = plant.dec_many(cases)
+    fast_verified = ctrl.verify_many(cases)
+    for c, fp, fv in zip(cases, fast_plain, fast_verified):
+        oracle = T.dec(pk, skd, c)
+        assert fp == oracle or (fp is BOTTOM and oracle is BOTTOM)
+        # The oracle's Eval fails exactly when an input tag fails.
+        oracle_eval = T.eval_(pk, skh, c, base[0])
+        assert (fv is BOTTOM) == (oracle_eval is BOTTOM)
+
+
+def test_a_key_without_skd_cannot_decrypt(keyset):
+    pk, _, skh = keyset
+    with pytest.raises(PermissionError):
+        FastKHE(pk, skh=skh).dec(T.enc(pk, element(pk, 2)))
+    with pytest.raises(PermissionError):
+        FastKHE(pk).verify(T.enc(pk, element(pk, 2)))
