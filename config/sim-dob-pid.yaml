@@ -30,5 +30,5 @@ reference:
 driver:
   name: sim
   sim:
-    coulomb_friction_amperes: 0.05
-    static_friction_amperes: 0.06
+    coulomb_friction_amperes: 0.02
+    static_friction_amperes: 0.024

@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from ..drivers.stage_model import StageParams
 from .errors import UserError
+
+_SP = StageParams()  # the simulated stage's defaults live with the model
 
 
 class ConfigError(UserError):
@@ -52,23 +55,23 @@ class Section:
 def _stage_section() -> Section:
     return Section(
         {
-            "K": Key("float", "true plant gain of P(s) = K/(s(s+a))", 28.288, "m/(A·s²)", min=0),
-            "a": Key("float", "true plant pole of P(s)", 34.0, "1/s", min=0),
-            "coulomb_friction_amperes": Key("float", "Coulomb friction, as an equivalent current", 0.05, "A", min=0),
-            "static_friction_amperes": Key("float", "break-away (static) friction; at least the Coulomb value", 0.06, "A", min=0),
-            "viscous_friction_amperes_per_mps": Key("float", "viscous friction beyond the model's a", 0.0, "A/(m/s)", min=0),
-            "load_disturbance_amperes": Key("float", "constant load disturbance d (enters as −B_p d)", 0.0, "A"),
-            "initial_position_m": Key("float", "stage position at start", 0.0, "m"),
-            "travel_m": Key("float", "travel between the end stops, centred on 0", 1.25, "m", min=0),
-            "counts_per_rev": Key("int", "encoder counts per motor revolution (after ×4)", 67108864, "counts", min=1),
-            "lead_m": Key("float", "ball-screw lead", 0.010, "m/rev", min=0),
-            "max_current_amperes": Key("float", "amplifier current limit", 3.6, "A", min=0),
-            "amperes_per_volt": Key("float", "amplifier scale: current per volt of DA command", 0.45, "A/V", min=0),
-            "da_range_volts": Key("float", "DA bipolar range ±V", 10.0, "V", min=0),
-            "da_bits": Key("int", "DA resolution", 16, "bits", min=1, max=32),
-            "substeps": Key("int", "integration substeps per period", 20, min=1, max=10000),
-            "seed": Key("int", "seed of the encoder noise generator", 1),
-            "encoder_noise_counts": Key("float", "standard deviation of encoder read noise", 0.0, "counts", min=0),
+            "K": Key("float", "true plant gain of P(s) = K/(s(s+a))", _SP.K, "m/(A·s²)", min=0),
+            "a": Key("float", "true plant pole of P(s)", _SP.a, "1/s", min=0),
+            "coulomb_friction_amperes": Key("float", "Coulomb friction, as an equivalent current", _SP.coulomb_friction_amperes, "A", min=0),
+            "static_friction_amperes": Key("float", "break-away (static) friction; at least the Coulomb value", _SP.static_friction_amperes, "A", min=0),
+            "viscous_friction_amperes_per_mps": Key("float", "viscous friction beyond the model's a", _SP.viscous_friction_amperes_per_mps, "A/(m/s)", min=0),
+            "load_disturbance_amperes": Key("float", "constant load disturbance d (enters as −B_p d)", _SP.load_disturbance_amperes, "A"),
+            "initial_position_m": Key("float", "stage position at start", _SP.initial_position_m, "m"),
+            "travel_m": Key("float", "travel between the end stops, centred on 0", _SP.travel_m, "m", min=0),
+            "counts_per_rev": Key("int", "encoder counts per motor revolution (after ×4)", _SP.counts_per_rev, "counts", min=1),
+            "lead_m": Key("float", "ball-screw lead", _SP.lead_m, "m/rev", min=0),
+            "max_current_amperes": Key("float", "amplifier current limit", _SP.max_current_amperes, "A", min=0),
+            "amperes_per_volt": Key("float", "amplifier scale: current per volt of DA command", _SP.amperes_per_volt, "A/V", min=0),
+            "da_range_volts": Key("float", "DA bipolar range ±V", _SP.da_range_volts, "V", min=0),
+            "da_bits": Key("int", "DA resolution", _SP.da_bits, "bits", min=1, max=32),
+            "substeps": Key("int", "integration substeps per period", _SP.substeps, min=1, max=10000),
+            "seed": Key("int", "seed of the encoder noise generator", _SP.seed),
+            "encoder_noise_counts": Key("float", "standard deviation of encoder read noise", _SP.encoder_noise_counts, "counts", min=0),
         },
         "the simulated stage (driver 'sim', and the CAN test drive)",
     )
@@ -137,7 +140,6 @@ SCHEMA = Section(
                 "on_fault": Key("str", "after a fault: resume on the next valid reply, or latch at 0 A until re-armed", "resume", choices=("resume", "latch")),
                 "reconnect_initial_s": Key("float", "first reconnect back-off", 0.02, "s", min=0.001),
                 "reconnect_max_s": Key("float", "largest reconnect back-off", 1.0, "s", min=0.001),
-                "ignore_detection": Key("bool", "EXPERIMENT ONLY: actuate falsified values instead of 0 A", False),
                 "consistency_check": Key("bool", "plant-side check Dec(Ψ̄) = Φ̄·ξ̄ (catches substitution and replay)", False),
                 "log_csv": Key("path", "per-cycle log file", None, nullable=True),
                 "realtime": Section(
@@ -174,6 +176,12 @@ SCHEMA = Section(
                 "pex": Section({}, "Interface PEX boards (see README)", optional=True, open=True),
                 "can": Section({}, "CANopen CiA 402 drive (see README)", optional=True, open=True),
             }
+        ),
+        "experiment": Section(
+            {
+                "ignore_detection": Key("bool", "EXPERIMENT ONLY: actuate what falsified ciphertexts decrypt to, instead of 0 A", False),
+            },
+            "settings that exist only to reproduce the paper's experiments",
         ),
         "attack": Section(
             {
@@ -260,7 +268,7 @@ def _validate(section: Section, data, src: str, path: str, base: Path) -> dict:
     for name, spec in section.keys.items():
         sub = f"{path}.{name}" if path else name
         if isinstance(spec, Section):
-            if spec.optional and name not in data:
+            if spec.optional and data.get(name) is None:
                 out[name] = None
             else:
                 out[name] = _validate(spec, data.get(name), src, sub, base)

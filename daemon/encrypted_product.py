@@ -146,27 +146,31 @@ class DecPlusResult:
 
     values: dict = field(default_factory=dict)  # row index (0-based) -> float or None
     bottoms: list = field(default_factory=list)  # [(i, j, θ, where)], where is "eval" or "dec"
+    acc: dict = field(default_factory=dict)  # row -> Σ_j (ζ/3)_L z (exact integer), or None
+    plains: dict = field(default_factory=dict)  # (row, j, t) 0-based -> decrypted Ψ̄_ij^θ ∈ G
 
     @property
     def ok(self) -> bool:
         return not self.bottoms and all(v is not None for v in self.values.values())
 
 
-def _sum_row(pk: PublicKey, gamma: Fraction, plains, i: int, result: DecPlusResult, where) -> None:
+def _sum_row(pk: PublicKey, gamma: Fraction, plains, i: int, result: DecPlusResult, where, cols=None) -> None:
     acc = 0
     failed = False
-    for j, pair in enumerate(plains):
+    for q, pair in enumerate(plains):
+        j = q if cols is None else cols[q]
         if any(m is BOTTOM for m in pair):
             failed = True
             for t, m in enumerate(pair):
                 if m is BOTTOM:
-                    result.bottoms.append((i + 1, j + 1, t + 1, where[j][t]))
+                    result.bottoms.append((i + 1, j + 1, t + 1, where[q][t]))
             continue
         try:
             acc += encoder.signed_magnitude(int(pair[0]), int(pair[1]), pk.p)
         except encoder.DecodeError:
             failed = True
             result.bottoms.append((i + 1, j + 1, 1, "decode"))
+    result.acc[i] = None if failed else acc
     result.values[i] = None if failed else acc * gamma.denominator / gamma.numerator
 
 
@@ -202,7 +206,7 @@ class ControllerEngine:
         self._verified = [[[None, None] for _ in range(self.n)] for _ in range(self.m)]
         self._prepared: list = [[[None, None] for _ in range(self.n)] for _ in range(self.m)]
 
-    def _verified_phi(self, i: int, j: int, t: int):
+    def verified_phi(self, i: int, j: int, t: int):
         """Verified(Enc(Φ̄_ij^θ)) or ⊥, re-verifying only if the component's bytes changed."""
         cur = self.phi[i][j][t]
         v = self._verified[i][j][t]
@@ -217,23 +221,24 @@ class ControllerEngine:
             for j in range(self.n):
                 for t in range(2):
                     if self._prepared[i][j][t] is None:
-                        vp = self._verified_phi(i, j, t)
+                        vp = self.verified_phi(i, j, t)
                         if vp is not BOTTOM:
                             self._prepared[i][j][t] = self.khe.prepare(vp, self.khe.randomizers(1)[0])
 
     def verify_xi(self, enc_xi) -> list:
-        """Verified(Enc(ξ̄_j^θ)) or ⊥ for each j, θ: once per period, whatever the number of rows."""
+        """Verified(Enc(ξ̄_j^θ)) or ⊥ for each given pair: once per request, whatever the number of rows."""
         flat = self.khe.verify_many([c for pair in enc_xi for c in pair])
-        return [flat[2 * j : 2 * j + 2] for j in range(len(enc_xi))]
+        return [flat[2 * q : 2 * q + 2] for q in range(len(enc_xi))]
 
-    def evaluate_row(self, i: int, vxi) -> list:
-        """[(Enc(Ψ̄_ij^1), Enc(Ψ̄_ij^2)) or ⊥ each] for row i (0-based), given verified ξ."""
+    def evaluate_row(self, i: int, vxi, cols=None) -> list:
+        """[(Enc(Ψ̄_ij^1), Enc(Ψ̄_ij^2)) or ⊥ each] for row i (0-based) and the columns ``cols``
+        (default: all), given verified ξ̄ for those columns in that order."""
         out = []
-        for j in range(self.n):
+        for q, j in enumerate(range(self.n) if cols is None else cols):
             pair = []
             for t in range(2):
-                vx = vxi[j][t]
-                vp = self._verified_phi(i, j, t)
+                vx = vxi[q][t]
+                vp = self.verified_phi(i, j, t)
                 if vx is BOTTOM or vp is BOTTOM:
                     pair.append(BOTTOM)
                     continue
@@ -265,17 +270,25 @@ class PlantCrypto:
             self._pool.extend(self.khe.randomizers(need))
 
     def encrypt_xi(self, xi: Sequence[float]) -> list:
-        """[(Enc(ξ̄_j^1), Enc(ξ̄_j^2))] for ξ (floats)."""
+        """[(Enc(ξ̄_j^1), Enc(ξ̄_j^2))] for the given ξ components (all of ξ, or a subset)."""
         if len(self._pool) < 2 * len(xi):
             self.refill()
         out = []
+        self.last_plain = []  # ξ̄ as encoded, for the optional plant-side consistency check
         for x in xi:
             m1, m2 = encoder.ecd(float(x), self.gamma_xi, self.pk.p)
+            self.last_plain.append((m1, m2))
             out.append((self.khe.enc(m1, self._pool.pop()), self.khe.enc(m2, self._pool.pop())))
         return out
 
-    def dec_plus(self, rows: dict) -> DecPlusResult:
-        """Dec+ of {i: [(ct1, ct2) or ⊥ each, over j]}: one batched Dec for all given rows."""
+    def value(self, acc: int) -> float:
+        """ψ̌ from an exact accumulator Σ (ζ/3)_L z: acc / (γΦ γξ), correctly rounded."""
+        return acc * self.gamma_psi.denominator / self.gamma_psi.numerator
+
+    def dec_plus(self, rows: dict, cols=None) -> DecPlusResult:
+        """Dec+ of {i: [(ct1, ct2) or ⊥ each, over the columns ``cols`` (default all)]}:
+        one batched Dec for all given rows.  Partial sums over column subsets add exactly
+        (`DecPlusResult.acc`)."""
         flat, where_of = [], []
         order = list(rows)
         for i in order:
@@ -287,11 +300,13 @@ class PlantCrypto:
         k = 0
         for i in order:
             ps, where = [], []
-            for pair in rows[i]:
+            for q, pair in enumerate(rows[i]):
+                j = q if cols is None else cols[q]
+                result.plains[(i, j, 0)], result.plains[(i, j, 1)] = plains[k], plains[k + 1]
                 ps.append((plains[k], plains[k + 1]))
                 where.append(tuple("eval" if c is BOTTOM else "dec" for c in pair))
                 k += 2
-            _sum_row(self.pk, self.gamma_psi, ps, i, result, where)
+            _sum_row(self.pk, self.gamma_psi, ps, i, result, where, cols)
         return result
 
 

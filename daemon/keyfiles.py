@@ -56,9 +56,15 @@ _SKH_FIELDS = ("k_tilde00", "k_tilde01", "k_tilde10", "k_tilde11")
 def write_keys(directory, pk: PublicKey, skd: DecryptionKey, skh: HomomorphicKey, overwrite: bool = False) -> dict:
     """Write the three key files into ``directory`` (created 0700 if missing); return their paths."""
     d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True, mode=0o700)
+    return write_key_files(d / PK_FILE, d / SKD_FILE, d / SKH_FILE, pk, skd, skh, overwrite)
+
+
+def write_key_files(pk_path, skd_path, skh_path, pk, skd, skh, overwrite: bool = False) -> dict:
+    """Write the three key files at the given paths (parent folders created 0700)."""
+    paths = {"pk": Path(pk_path), "skd": Path(skd_path), "skh": Path(skh_path)}
+    for path in paths.values():
+        path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
     fp = pk.fingerprint()
-    paths = {"pk": d / PK_FILE, "skd": d / SKD_FILE, "skh": d / SKH_FILE}
     _write(paths["pk"], _hexdoc("public", fp, pk, _PK_FIELDS), 0o644, overwrite)
     _write(paths["skd"], _hexdoc("decryption", fp, skd, _SKD_FIELDS), 0o600, overwrite)
     _write(paths["skh"], _hexdoc("homomorphic", fp, skh, _SKH_FIELDS), 0o600, overwrite)

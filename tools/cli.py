@@ -56,6 +56,9 @@ def main(argv=None) -> int:
 
     for name, module, helptext in (
         ("analyze", "analyze", "closed-loop analysis of a configured controller"),
+        ("controller", "controller_cmd", "run the controller process (Enc(Φ̄), pk, sk_h only)"),
+        ("daemon", "daemon_cmd", "run the plant-side 10 ms daemon"),
+        ("run", "run_cmd", "run one experiment: controller process + daemon, then log and summary"),
     ):
         p = sub.add_parser(name, help=helptext)
         mod = __import__(f"khe_stage.tools.{module}", fromlist=["add_arguments", "main"])

@@ -1,0 +1,49 @@
+"""The optional plant-side consistency check: Dec(Ψ̄_ij^θ) = Φ̄_ij^θ · ξ̄_j^θ (mod p).
+
+KHE's tags stop *malleation*: a ciphertext changed without sk_h fails Eval or Dec.  They do not
+stop *substitution* or *replay*: the public key lets anyone encrypt, so a fresh, validly tagged
+Enc(Φ̄'_ij) in the controller, or a fresh Enc(ξ̄'_j) on the wire, passes every check, and a
+recorded reply replayed later is also validly tagged (the paper notes replay goes undetected).
+
+The plant holds sk_d, so it can close both gaps for itself: it decrypts Enc(Φ̄) once at start-up
+(pinning Φ̄, and refusing to start if it is not the configured controller's encoding), and in
+every period compares each decrypted product with Φ̄_ij^θ · ξ̄_j^θ for the ξ̄ it sent.  Any
+mismatch is a fault like ⊥, localized to (i, j, θ).  Cost: one modular multiplication per product.
+"""
+from __future__ import annotations
+
+from . import encoder, khe_textbook
+from .errors import UserError
+from .khe_types import BOTTOM
+
+
+class ConsistencyCheck:
+    def __init__(self, pk, skd, enc_phi, expected_phi=None):
+        self.p = pk.p
+        self.phi_bar = {}
+        for i, row in enumerate(enc_phi.cts):
+            for j, pair in enumerate(row):
+                for t, c in enumerate(pair):
+                    m = khe_textbook.dec(pk, skd, c)
+                    if m is BOTTOM:
+                        raise UserError(f"Enc(Φ̄) component ({i + 1}, {j + 1}, {t + 1}) does not decrypt: the file is falsified")
+                    self.phi_bar[(i, j, t)] = m
+        if expected_phi is not None:
+            g = enc_phi.gamma
+            for i, row in enumerate(expected_phi):
+                for j, v in enumerate(row):
+                    if encoder.ecd(float(v), g, pk.p) != (self.phi_bar[(i, j, 0)], self.phi_bar[(i, j, 1)]):
+                        raise UserError(f"Enc(Φ̄) does not hold the configured controller: Φ_{i + 1}{j + 1} differs")
+
+    def check(self, phase, rows) -> list:
+        """[(i, j, θ)] (1-based) of the given rows whose decrypted product is not Φ̄·ξ̄."""
+        failed = []
+        for i in rows:
+            for q, j in enumerate(phase.cols):
+                for t in range(2):
+                    m = phase.plains.get((i, j, t))
+                    if m is None or m is BOTTOM:
+                        continue  # already a ⊥, reported as such
+                    if int(m) != self.phi_bar[(i, j, t)] * phase.xi_plain[q][t] % self.p:
+                        failed.append((i + 1, j + 1, t + 1))
+        return failed

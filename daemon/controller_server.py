@@ -1,0 +1,224 @@
+"""The controller process: evaluates the encrypted controller for one plant at a time.
+
+It holds Enc(Φ̄), the public key and the homomorphic-operation key, never the decryption key
+(it refuses to start when its config names one).  For each EVAL request it verifies Enc(ξ̄),
+evaluates every product Enc(Ψ̄_ij^θ) = Eval(Enc(Φ̄_ij^θ), Enc(ξ̄_j^θ)) and answers in the
+requested row order, the u row in its own first part so that the plant can actuate early.  In
+the idle time after a reply it prepares the next period's randomizers (`ControllerEngine.refill`).
+
+Robustness: a malformed request gets an ERROR frame and the connection stays open; a frame that
+breaks framing (bad magic, over the size cap, truncated, stalled mid-frame) closes the connection;
+either way the server goes on to accept the next plant.  SIGTERM and SIGINT stop it cleanly.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import select
+import signal
+import socket
+import time
+from pathlib import Path
+
+from . import keyfiles, protocol
+from .encrypted_product import ControllerEngine, EncryptedMatrix
+from .errors import UserError
+from .khe_types import BOTTOM
+
+log = logging.getLogger("khe_stage.controller")
+
+# A frame whose header has arrived must be complete within this time, or the peer is dropped:
+# a stalled client must not hang the server.
+FRAME_COMPLETION_TIMEOUT_S = 1.0
+
+
+def parse_address(address: str):
+    """('unix', path) or ('tcp', (host, port)) from 'unix:PATH' / 'tcp:HOST:PORT'."""
+    kind, _, rest = address.partition(":")
+    if kind == "unix" and rest:
+        return "unix", rest
+    if kind == "tcp":
+        host, _, port = rest.rpartition(":")
+        if host and port.isdigit():
+            return "tcp", (host.strip("[]"), int(port))
+    raise UserError(f"bad address {address!r}: expected unix:PATH or tcp:HOST:PORT")
+
+
+def listen(address: str) -> socket.socket:
+    kind, where = parse_address(address)
+    if kind == "unix":
+        path = Path(where)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.exists() or path.is_symlink():
+            path.unlink()  # a stale socket from an earlier run
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.bind(str(path))
+        os.chmod(path, 0o660)
+    else:
+        family = socket.AF_INET6 if ":" in where[0] else socket.AF_INET
+        s = socket.socket(family, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(where)
+    s.listen(4)
+    return s
+
+
+class ControllerServer:
+    def __init__(self, cfg: dict, metrics=None, notifier=None):
+        keys = cfg["keys"]
+        if keys.get("decryption"):
+            raise UserError(
+                f"{cfg.get('_source', 'config')}: keys.decryption is set; the controller process must never "
+                "hold the decryption key: remove it from the controller's config"
+            )
+        if not keys.get("homomorphic"):
+            raise UserError(f"{cfg.get('_source', 'config')}: keys.homomorphic: is required for the controller")
+        self.cfg = cfg
+        self.pk = keyfiles.load_public_key(keys["public"])
+        skh = keyfiles.load_homomorphic_key(keys["homomorphic"], self.pk)
+        try:
+            enc_phi = EncryptedMatrix.load(keys["enc_phi"], self.pk)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        self.engine = ControllerEngine(self.pk, skh, enc_phi)
+        self.max_frame = cfg["transport"]["max_frame_bytes"]
+        self.address = cfg["transport"]["address"]
+        self.metrics = metrics
+        self.notifier = notifier
+        self.attack = None  # set by the attack test interface (tools/attack.py), off by default
+        self.ignore_detection = bool(cfg.get("experiment", {}) and cfg["experiment"].get("ignore_detection"))
+        self._stop = False
+        self.requests = 0
+        self.errors = 0
+
+    def stop(self, *_):
+        self._stop = True
+
+    # ---- serving --------------------------------------------------------------------------
+    def serve_forever(self, ready=None) -> None:
+        signal.signal(signal.SIGTERM, self.stop)
+        signal.signal(signal.SIGINT, self.stop)
+        self.engine.refill()
+        srv = listen(self.address)
+        log.info("controller listening on %s (key set %s, %d-bit, Φ %dx%d)", self.address,
+                 self.pk.fingerprint(), self.pk.bits, self.engine.m, self.engine.n)
+        if ready:
+            ready()
+        try:
+            while not self._stop:
+                r, _, _ = select.select([srv], [], [], 0.2)
+                if self.notifier:
+                    self.notifier.watchdog()
+                if not r:
+                    continue
+                conn, _ = srv.accept()
+                log.info("plant connected")
+                try:
+                    self._serve(conn)
+                except Exception:  # never let one connection take the server down
+                    log.exception("connection ended by an unexpected error")
+                finally:
+                    conn.close()
+                    log.info("plant disconnected")
+        finally:
+            srv.close()
+            kind, where = parse_address(self.address)
+            if kind == "unix":
+                Path(where).unlink(missing_ok=True)
+            log.info("controller stopped after %d requests (%d errors)", self.requests, self.errors)
+
+    def _send_error(self, conn, seq: int, code: int, msg: str) -> None:
+        self.errors += 1
+        log.warning("request %d refused: %s", seq, msg)
+        if self.metrics:
+            self.metrics.bad_request(code)
+        try:
+            conn.sendall(protocol.frame(protocol.ERROR, seq, protocol.error_payload(code, msg)))
+        except OSError:
+            pass
+
+    def _serve(self, conn: socket.socket) -> None:
+        last_seq = -1
+        hello = None
+        while not self._stop:
+            r, _, _ = select.select([conn], [], [], 0.2)
+            if self.notifier:
+                self.notifier.watchdog()
+            if not r:
+                continue
+            conn.settimeout(FRAME_COMPLETION_TIMEOUT_S)
+            try:
+                ftype, seq, payload = protocol.read_frame(conn, self.max_frame)
+            except protocol.PeerClosed:
+                return
+            except protocol.ProtocolError as exc:
+                self._send_error(conn, 0, exc.code, str(exc))
+                return  # framing is lost: drop this plant, accept the next
+            except (socket.timeout, OSError) as exc:
+                log.warning("dropping plant: %s", exc.__class__.__name__)
+                return
+            try:
+                if ftype == protocol.HELLO:
+                    hello = self._hello(conn, seq, payload)
+                elif ftype == protocol.EVAL:
+                    if hello is None:
+                        raise protocol.ProtocolError(protocol.E_SEQUENCE, "EVAL before HELLO")
+                    if seq <= last_seq:
+                        raise protocol.ProtocolError(protocol.E_SEQUENCE, f"seq {seq} not after {last_seq}")
+                    last_seq = seq
+                    self._eval(conn, seq, payload)
+                    self.engine.refill()  # idle time: the next period's randomizers
+                else:
+                    raise protocol.ProtocolError(protocol.E_TYPE, f"unknown frame type 0x{ftype:02x}")
+            except protocol.ProtocolError as exc:
+                self._send_error(conn, seq, exc.code, str(exc))
+                if exc.fatal:
+                    return
+
+    def _hello(self, conn, seq: int, payload: bytes):
+        h = protocol.Hello.unpack(payload)
+        mine = protocol.Hello(self.pk.width, self.engine.m, self.engine.n, self.pk.fingerprint())
+        if h != mine:
+            raise protocol.ProtocolError(protocol.E_KEYSET, f"plant has {h}, controller has {mine}")
+        conn.sendall(protocol.frame(protocol.HELLO_OK, seq, mine.pack()))
+        return h
+
+    def _eval(self, conn, seq: int, payload: bytes) -> None:
+        t0 = time.perf_counter()
+        rows, cols, enc_xi = protocol.unpack_eval(payload, self.engine.m, self.engine.n, self.pk.width)
+        self.requests += 1
+        if self.attack is not None:
+            self.attack.apply(self.engine, seq)
+        vxi = self.engine.verify_xi(enc_xi)
+        # Every ⊥ in the requested columns goes into the first part, so the plant knows of a ⊥
+        # in any row before it actuates.
+        bottoms = [
+            (i + 1, j + 1, t + 1)
+            for i in range(self.engine.m)
+            for q, j in enumerate(cols)
+            for t in range(2)
+            if vxi[q][t] is BOTTOM or self.engine.verified_phi(i, j, t) is BOTTOM
+        ]
+        w = self.pk.width
+        first, rest = rows[:1], rows[1:]
+        for part, group in enumerate((first, rest)):
+            if not group:
+                continue
+            out = {i: self.engine.evaluate_row(i, vxi, cols) for i in group}
+            forced = self._compute_anyway(out, cols, enc_xi) if (bottoms and self.ignore_detection) else None
+            last = part == 1 or not rest
+            conn.sendall(protocol.frame(protocol.EVAL_PART, seq, protocol.pack_part(part, last, bottoms, out, w, forced)))
+        if self.metrics:
+            self.metrics.request_done(time.perf_counter() - t0, bottoms)
+
+    def _compute_anyway(self, out: dict, cols, enc_xi) -> dict:
+        """EXPERIMENT ONLY (detection ignored): the products Eval refused, computed without checks."""
+        from .khe_unchecked import eval_unchecked
+
+        forced = {}
+        for i, pairs in out.items():
+            for q, pair in enumerate(pairs):
+                for t, c in enumerate(pair):
+                    if c is BOTTOM:
+                        forced[(i, q, t)] = eval_unchecked(self.engine.khe, self.engine.phi[i][cols[q]][t], enc_xi[q][t])
+        return forced

@@ -1,0 +1,62 @@
+"""EXPERIMENT ONLY: Eval and Dec with their integrity checks switched off.
+
+The paper shows what falsification does when detection is ignored (case 2 destabilizes the
+stage, case 1 degrades tracking).  Reproducing that needs the products the checks refuse, so
+this module computes them: `eval_unchecked` is Eval without the input-tag checks, `dec_unchecked`
+is m = ε / π without the π̂ and η checks.  Nothing here is reachable unless a config sets
+``experiment.ignore_detection: true``, and the loop logs every cycle that used it.
+"""
+from __future__ import annotations
+
+import secrets
+
+import gmpy2
+from gmpy2 import mpz
+
+from . import encoder
+from .khe_fast import FastKHE
+from .khe_types import BOTTOM, Ciphertext
+
+
+def eval_unchecked(khe: FastKHE, c1, c2) -> Ciphertext:
+    """The product ciphertext with a fresh, valid tag, whatever the inputs' tags say."""
+    p, q = khe.p, khe.q
+    g0, g1, s, s_hat = khe._bases[:4]
+    w = mpz(secrets.randbelow(int(q)))
+    x0 = mpz(c1[0]) * c2[0] * gmpy2.powmod(g0, w, p) % p
+    x1 = mpz(c1[1]) * c2[1] * gmpy2.powmod(g1, w, p) % p
+    eps = mpz(c1[2]) * c2[2] * gmpy2.powmod(s, w, p) % p
+    pi_hat = mpz(c1[3]) * c2[3] * gmpy2.powmod(s_hat, w, p) % p
+    kt00, kt01, kt10, kt11 = khe._kt
+    delta = khe._gamma(x0, x1, eps, pi_hat)
+    z = gmpy2.powmod(x0, (kt00 + delta * kt10) % q, p) * gmpy2.powmod(x1, (kt01 + delta * kt11) % q, p) % p
+    return Ciphertext(x0, x1, eps, pi_hat, khe._f(z))
+
+
+def dec_unchecked(khe: FastKHE, c) -> mpz:
+    """ε / π with no integrity check (x0, x1 need only be units mod p)."""
+    p = khe.p
+    pi = gmpy2.powmod(mpz(c[0]), khe.q - khe._k_inv[0], p) * gmpy2.powmod(mpz(c[1]), khe.q - khe._k_inv[1], p) % p
+    return mpz(c[2]) * gmpy2.invert(pi, p) % p
+
+
+def dec_plus_unchecked(crypto, rows: dict, forced: dict) -> dict:
+    """Σ_j (ζ/3)_L z for each row (the exact accumulator of Dec+), decrypting falsified
+    ciphertexts as if they were genuine; ``forced`` holds what the controller computed anyway."""
+    out = {}
+    for i, pairs in rows.items():
+        acc = 0
+        for j, pair in enumerate(pairs):
+            ms = []
+            for t, c in enumerate(pair):
+                if c is BOTTOM:
+                    c = forced.get((i, j, t))
+                    if c is None:
+                        raise ValueError(f"component ({i + 1}, {j + 1}, {t + 1}) was not computed")
+                ms.append(int(dec_unchecked(crypto.khe, c)))
+            try:
+                acc += encoder.signed_magnitude(ms[0], ms[1], crypto.pk.p)
+            except encoder.DecodeError:
+                acc += 0  # a sign that decodes to nothing contributes nothing
+        out[i] = acc
+    return out

@@ -1,0 +1,138 @@
+"""The plant's connection to the controller process, with deadlines on every wait.
+
+All waits are bounded by an absolute deadline on the monotonic clock, so a slow, silent or
+vanished controller costs the loop at most the time left in its cycle.  Replies to an earlier
+request (a late answer to a cycle that already timed out) are recognised by their seq and dropped.
+"""
+from __future__ import annotations
+
+import select
+import socket
+import time
+
+from . import protocol
+from .controller_server import parse_address
+
+
+class ControllerUnavailable(ConnectionError):
+    """Not connected, or the connection was lost."""
+
+
+class ReplyTimeout(TimeoutError):
+    """The reply did not arrive by its deadline."""
+
+
+class ControllerRefused(Exception):
+    """The controller answered with an ERROR frame."""
+
+
+class ControllerClient:
+    def __init__(self, address: str, hello: protocol.Hello, max_frame_bytes: int):
+        self.address = address
+        self.hello = hello
+        self.max_frame = max_frame_bytes
+        self.sock: socket.socket | None = None
+        self._buf = bytearray()
+
+    @property
+    def connected(self) -> bool:
+        return self.sock is not None
+
+    def close(self) -> None:
+        if self.sock is not None:
+            try:
+                self.sock.close()
+            finally:
+                self.sock = None
+                self._buf.clear()
+
+    def connect(self, deadline: float) -> None:
+        """Connect and exchange HELLO before ``deadline`` (monotonic seconds), or raise."""
+        self.close()
+        kind, where = parse_address(self.address)
+        s = socket.socket(socket.AF_UNIX if kind == "unix" else (socket.AF_INET6 if ":" in where[0] else socket.AF_INET), socket.SOCK_STREAM)
+        try:
+            s.settimeout(max(1e-4, deadline - time.monotonic()))
+            s.connect(where)
+            if kind == "tcp":
+                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            s.setblocking(False)
+            self.sock = s
+            self._send(protocol.frame(protocol.HELLO, 0, self.hello.pack()))
+            ftype, _, payload = self._read(deadline, 0)
+            if ftype != protocol.HELLO_OK:
+                raise ControllerRefused(f"HELLO refused: {payload!r}")
+        except (OSError, ReplyTimeout, ControllerRefused, protocol.ProtocolError) as exc:
+            self.close()
+            s.close()
+            raise ControllerUnavailable(f"cannot connect to {self.address}: {exc}") from None
+
+    def _send(self, data: bytes) -> None:
+        if self.sock is None:
+            raise ControllerUnavailable("not connected")
+        try:
+            self._send_nonblocking(data)
+        except OSError as exc:
+            self.close()
+            raise ControllerUnavailable(f"send failed: {exc}") from None
+
+    def _send_nonblocking(self, data: bytes, limit_s: float = 0.005) -> None:
+        view = memoryview(data)
+        give_up = time.monotonic() + limit_s
+        while view:
+            try:
+                n = self.sock.send(view)
+                view = view[n:]
+            except BlockingIOError:
+                if time.monotonic() > give_up:
+                    raise OSError("controller is not reading (send buffer full)") from None
+                select.select([], [self.sock], [], 0.001)
+
+    def send_eval(self, seq: int, rows: list[int], cols: list[int], enc_xi, width: int) -> None:
+        self._send(protocol.frame(protocol.EVAL, seq, protocol.pack_eval(rows, cols, enc_xi, width)))
+
+    def _fill(self, deadline: float, need: int) -> None:
+        while len(self._buf) < need:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ReplyTimeout("reply deadline passed")
+            r, _, _ = select.select([self.sock], [], [], left)
+            if not r:
+                raise ReplyTimeout("reply deadline passed")
+            try:
+                chunk = self.sock.recv(1 << 16)
+            except BlockingIOError:
+                continue
+            except OSError as exc:
+                self.close()
+                raise ControllerUnavailable(f"receive failed: {exc}") from None
+            if not chunk:
+                self.close()
+                raise ControllerUnavailable("controller closed the connection")
+            self._buf += chunk
+
+    def _read(self, deadline: float, seq: int) -> tuple[int, int, bytes]:
+        """The next frame for request ``seq``; frames of other requests are dropped."""
+        if self.sock is None:
+            raise ControllerUnavailable("not connected")
+        while True:
+            self._fill(deadline, protocol.HEADER.size)
+            magic, version, ftype, fseq, length = protocol.HEADER.unpack_from(self._buf)
+            if magic != protocol.MAGIC or version != protocol.VERSION or length > self.max_frame:
+                self.close()
+                raise ControllerUnavailable("controller sent a broken frame")
+            self._fill(deadline, protocol.HEADER.size + length)
+            payload = bytes(self._buf[protocol.HEADER.size : protocol.HEADER.size + length])
+            del self._buf[: protocol.HEADER.size + length]
+            if fseq != seq:
+                continue  # a stale reply to an earlier cycle
+            if ftype == protocol.ERROR:
+                code, msg = protocol.parse_error(payload)
+                raise ControllerRefused(f"controller error {code}: {msg}")
+            return ftype, fseq, payload
+
+    def read_part(self, seq: int, deadline: float, n: int, width: int) -> protocol.Part:
+        ftype, _, payload = self._read(deadline, seq)
+        if ftype != protocol.EVAL_PART:
+            raise ControllerRefused(f"unexpected frame type 0x{ftype:02x}")
+        return protocol.unpack_part(payload, n, width)

@@ -1,0 +1,41 @@
+"""Assembling the plant daemon from a validated config: keys, Φ, bounds, driver, log."""
+from __future__ import annotations
+
+import logging
+
+from . import config, encrypted_product, keyfiles
+from .cyclelog import CycleLog
+from .errors import UserError
+from .plant_loop import PlantLoop
+from .reference import Reference
+
+log = logging.getLogger("khe_stage.daemon")
+
+
+def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, driver=None) -> tuple[PlantLoop, CycleLog | None]:
+    keys = cfg["keys"]
+    if not keys.get("decryption"):
+        raise UserError(f"{cfg.get('_source', 'config')}: keys.decryption: is required for the plant daemon")
+    pk = keyfiles.load_public_key(keys["public"])
+    skd = keyfiles.load_decryption_key(keys["decryption"], pk)
+    design = config.controller_design(cfg)
+    bounds = config.xi_bounds(cfg)
+    used = encrypted_product.check_overflow(pk.q, design.Phi.tolist(), cfg["crypto"]["gamma_phi"], cfg["crypto"]["gamma_xi"], bounds)
+    log.info("overflow check passed: the largest product uses %.3g of q", used)
+    consistency = None
+    if cfg["daemon"]["consistency_check"]:
+        from .consistency import ConsistencyCheck
+
+        try:
+            enc_phi = encrypted_product.EncryptedMatrix.load(keys["enc_phi"], pk)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        consistency = ConsistencyCheck(pk, skd, enc_phi, design.Phi.tolist())
+    if driver is None:
+        from .. import drivers
+
+        driver = drivers.create(cfg["driver"])
+    cyclelog = CycleLog(log_path) if log_path else None
+    loop = PlantLoop(cfg, driver, pk, skd, design, Reference.from_config(cfg["reference"]), bounds,
+                     cyclelog=cyclelog, metrics=metrics, notifier=notifier, consistency=consistency)
+    return loop, cyclelog

@@ -1,0 +1,255 @@
+"""The wire protocol between the plant daemon and the controller process (version 1).
+
+Everything is big-endian.  A connection carries frames; each frame is a 12-byte header and a payload:
+
+    offset size  field
+    0      2     magic  b"KS"
+    2      1     version = 1
+    3      1     type (below)
+    4      4     seq: u32, the request's sequence number, echoed in every reply frame
+    8      4     length: u32, payload bytes; a frame longer than the receiver's cap
+                 (transport.max_frame_bytes) is refused and the connection closed
+
+A ciphertext is 4·W + 32 bytes: x0, x1, ε, π̂ each as W = ceil(ℓ/8) bytes, then η (32 bytes).
+
+Frame types and payloads:
+
+    0x01 HELLO         plant → controller
+         u16 W, u8 m (rows of Φ), u8 n (columns), 16 bytes key-set fingerprint (ASCII hex)
+    0x81 HELLO_OK      controller → plant, same payload as HELLO (the controller's values)
+    0x02 EVAL          plant → controller
+         u8 k, then k row indices (0-based) in the order the plant wants them (u row first),
+         u8 c, then c column indices j (0-based) of the ξ components carried,
+         then c pairs of ciphertexts Enc(ξ̄_j^1), Enc(ξ̄_j^2), in that column order.
+         seq must be larger than every earlier EVAL's seq on this connection.
+         (The plant sends the columns it knows before sampling, x̌(t) and r(t), ahead of time,
+         and only y(t) at the sampling instant; see plant_loop.)
+    0x82 EVAL_PART     controller → plant, one or more per EVAL, in the requested row order
+         u8 part, u8 last (1 on the final part), u16 e, then e entries (u8 i, u8 j, u8 θ) (1-based):
+         every component, in the request's columns and all rows, for which Eval returned ⊥
+         (repeated in each part, so the plant knows of any ⊥ before it actuates);
+         u8 r, then r rows: u8 row index, then c pairs of entries (the request's columns, in its
+         order), each u8 status + ciphertext
+         (status 0 = valid, 1 = ⊥ from Eval with an all-zero ciphertext, 2 = ⊥ but computed
+         anyway, only when the controller runs with detection ignored for an experiment).
+    0x8F ERROR         either way: u16 code, then a UTF-8 message.  The connection stays open
+                       after codes below 100 (a bad request) and is closed after the others.
+
+Error codes: 1 malformed payload, 2 out-of-sequence, 3 unknown type, 4 wrong key set or shape,
+100 bad magic or version, 101 frame too large, 102 truncated frame.
+"""
+from __future__ import annotations
+
+import socket
+import struct
+from dataclasses import dataclass
+
+from .khe_types import BOTTOM, Ciphertext
+
+MAGIC = b"KS"
+VERSION = 1
+HEADER = struct.Struct(">2sBBII")
+
+HELLO, EVAL = 0x01, 0x02
+HELLO_OK, EVAL_PART, ERROR = 0x81, 0x82, 0x8F
+
+E_MALFORMED, E_SEQUENCE, E_TYPE, E_KEYSET = 1, 2, 3, 4
+E_MAGIC, E_TOO_LARGE, E_TRUNCATED = 100, 101, 102
+
+ST_OK, ST_BOTTOM, ST_BOTTOM_COMPUTED = 0, 1, 2
+
+
+class ProtocolError(Exception):
+    """A frame that breaks the protocol; ``code`` is the error code to answer with."""
+
+    def __init__(self, code: int, message: str):
+        super().__init__(message)
+        self.code = code
+
+    @property
+    def fatal(self) -> bool:
+        return self.code >= 100
+
+
+class PeerClosed(ConnectionError):
+    """The other side closed the connection."""
+
+
+# ---- frames ----------------------------------------------------------------------------------
+def frame(ftype: int, seq: int, payload: bytes = b"") -> bytes:
+    return HEADER.pack(MAGIC, VERSION, ftype, seq & 0xFFFFFFFF, len(payload)) + payload
+
+
+def _recv_exact(sock: socket.socket, n: int, buf: bytearray | None = None) -> bytes:
+    out = bytearray()
+    while len(out) < n:
+        chunk = sock.recv(n - len(out))
+        if not chunk:
+            if out:
+                raise ProtocolError(E_TRUNCATED, f"connection closed inside a frame ({len(out)} of {n} bytes)")
+            raise PeerClosed("peer closed the connection")
+        out += chunk
+    return bytes(out)
+
+
+def read_frame(sock: socket.socket, max_bytes: int) -> tuple[int, int, bytes]:
+    """(type, seq, payload) of the next frame; blocks subject to the socket's timeout."""
+    magic, version, ftype, seq, length = HEADER.unpack(_recv_exact(sock, HEADER.size))
+    if magic != MAGIC or version != VERSION:
+        raise ProtocolError(E_MAGIC, f"bad magic or version ({magic!r}, {version})")
+    if length > max_bytes:
+        raise ProtocolError(E_TOO_LARGE, f"frame of {length} bytes exceeds the cap of {max_bytes}")
+    try:
+        payload = _recv_exact(sock, length) if length else b""
+    except PeerClosed:
+        raise ProtocolError(E_TRUNCATED, "connection closed before the payload") from None
+    return ftype, seq, payload
+
+
+def error_payload(code: int, message: str) -> bytes:
+    return struct.pack(">H", code) + message.encode("utf-8", "replace")[:1000]
+
+
+def parse_error(payload: bytes) -> tuple[int, str]:
+    if len(payload) < 2:
+        return 0, "malformed error frame"
+    return struct.unpack_from(">H", payload)[0], payload[2:].decode("utf-8", "replace")
+
+
+# ---- ciphertexts -----------------------------------------------------------------------------
+def ct_size(width: int) -> int:
+    return 4 * width + 32
+
+
+def pack_ct(c, width: int) -> bytes:
+    return b"".join(int(v).to_bytes(width, "big") for v in c[:4]) + bytes(c[4])
+
+
+def unpack_ct(buf, off: int, width: int) -> Ciphertext:
+    vals = [int.from_bytes(buf[off + k * width : off + (k + 1) * width], "big") for k in range(4)]
+    return Ciphertext(*vals, bytes(buf[off + 4 * width : off + 4 * width + 32]))
+
+
+# ---- HELLO ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Hello:
+    width: int
+    m: int
+    n: int
+    fingerprint: str
+
+    def pack(self) -> bytes:
+        return struct.pack(">HBB", self.width, self.m, self.n) + self.fingerprint.encode("ascii")[:16].ljust(16, b"\0")
+
+    @classmethod
+    def unpack(cls, payload: bytes) -> "Hello":
+        if len(payload) != 20:
+            raise ProtocolError(E_MALFORMED, f"HELLO payload must be 20 bytes, got {len(payload)}")
+        w, m, n = struct.unpack_from(">HBB", payload)
+        return cls(w, m, n, payload[4:20].rstrip(b"\0").decode("ascii", "replace"))
+
+
+# ---- EVAL --------------------------------------------------------------------------------------
+def pack_eval(rows: list[int], cols: list[int], enc_xi, width: int) -> bytes:
+    """enc_xi: [(Enc(ξ̄_j^1), Enc(ξ̄_j^2))] for j in cols, in that order."""
+    head = bytes([len(rows)]) + bytes(rows) + bytes([len(cols)]) + bytes(cols)
+    return head + b"".join(pack_ct(c, width) for pair in enc_xi for c in pair)
+
+
+def unpack_eval(payload: bytes, m: int, n: int, width: int) -> tuple[list[int], list[int], list]:
+    """(row order, columns, [(Enc(ξ̄_j^1), Enc(ξ̄_j^2)) per column]) or ProtocolError(E_MALFORMED)."""
+    if not payload:
+        raise ProtocolError(E_MALFORMED, "empty EVAL")
+    k = payload[0]
+    rows = list(payload[1 : 1 + k])
+    if k == 0 or len(rows) != k or len(set(rows)) != k or any(r >= m for r in rows):
+        raise ProtocolError(E_MALFORMED, f"bad row list {rows} for Φ with {m} rows")
+    off = 1 + k
+    if off >= len(payload):
+        raise ProtocolError(E_MALFORMED, "EVAL ends before its column list")
+    c = payload[off]
+    cols = list(payload[off + 1 : off + 1 + c])
+    if c == 0 or len(cols) != c or len(set(cols)) != c or any(j >= n for j in cols):
+        raise ProtocolError(E_MALFORMED, f"bad column list {cols} for Φ with {n} columns")
+    off += 1 + c
+    size = ct_size(width)
+    if len(payload) != off + 2 * c * size:
+        raise ProtocolError(E_MALFORMED, f"EVAL carries {len(payload) - off} ciphertext bytes, expected {2 * c * size}")
+    enc_xi = [(unpack_ct(payload, off + (2 * q) * size, width), unpack_ct(payload, off + (2 * q + 1) * size, width)) for q in range(c)]
+    return rows, cols, enc_xi
+
+
+# ---- EVAL_PART ----------------------------------------------------------------------------------
+def pack_part(part: int, last: bool, eval_bottoms, rows: dict, width: int, computed_anyway: dict | None = None) -> bytes:
+    """rows: {row index: [(ct or ⊥, ct or ⊥)] over the request's columns};
+    computed_anyway: {(row, position in the column list, t): ct} for status 2."""
+    zero = bytes(ct_size(width))
+    out = bytearray(struct.pack(">BBH", part, 1 if last else 0, len(eval_bottoms)))
+    for i, j, t in eval_bottoms:
+        out += bytes((i, j, t))
+    out.append(len(rows))
+    for i, pairs in rows.items():
+        out.append(i)
+        for j, pair in enumerate(pairs):
+            for t, c in enumerate(pair):
+                if c is BOTTOM:
+                    forced = computed_anyway.get((i, j, t)) if computed_anyway else None
+                    if forced is not None:
+                        out.append(ST_BOTTOM_COMPUTED)
+                        out += pack_ct(forced, width)
+                    else:
+                        out.append(ST_BOTTOM)
+                        out += zero
+                else:
+                    out.append(ST_OK)
+                    out += pack_ct(c, width)
+    return bytes(out)
+
+
+@dataclass
+class Part:
+    part: int
+    last: bool
+    eval_bottoms: list  # [(i, j, θ)], 1-based
+    rows: dict  # {row: [(ct or ⊥, ct or ⊥)] over the request's columns}
+    computed_anyway: dict  # {(row, position, t): ct} (0-based), status-2 entries
+
+
+def unpack_part(payload: bytes, n: int, width: int) -> Part:
+    """Parse an EVAL_PART whose rows carry ``n`` pairs (the number of columns requested)."""
+    try:
+        part, last, e = struct.unpack_from(">BBH", payload)
+        off = 4
+        bottoms = [tuple(payload[off + 3 * k : off + 3 * k + 3]) for k in range(e)]
+        off += 3 * e
+        r = payload[off]
+        off += 1
+        size = ct_size(width)
+        rows, forced = {}, {}
+        for _ in range(r):
+            i = payload[off]
+            off += 1
+            pairs = []
+            for j in range(n):
+                pair = []
+                for t in range(2):
+                    status = payload[off]
+                    if off + 1 + size > len(payload):
+                        raise IndexError
+                    c = unpack_ct(payload, off + 1, width)
+                    off += 1 + size
+                    if status == ST_OK:
+                        pair.append(c)
+                    elif status in (ST_BOTTOM, ST_BOTTOM_COMPUTED):
+                        pair.append(BOTTOM)
+                        if status == ST_BOTTOM_COMPUTED:
+                            forced[(i, j, t)] = c
+                    else:
+                        raise ProtocolError(E_MALFORMED, f"unknown entry status {status}")
+                pairs.append(tuple(pair))
+            rows[i] = pairs
+        if off != len(payload):
+            raise ProtocolError(E_MALFORMED, f"{len(payload) - off} stray bytes after EVAL_PART")
+        return Part(part, bool(last), bottoms, rows, forced)
+    except (IndexError, struct.error):
+        raise ProtocolError(E_MALFORMED, "truncated EVAL_PART") from None

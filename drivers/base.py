@@ -1,0 +1,109 @@
+"""The one interface the loop talks to: a stage driver, in SI units.
+
+    open()                      connect; the output is 0 A afterwards
+    read_position_m() -> float  stage position, metres
+    write_current_a(i)          current command, amperes (the amplifier's input)
+    enable() / disable()        amplifier on / off (off means 0 A)
+    faults() -> list[str]       faults the back end knows of (empty when healthy)
+    close()                     0 A, then release; safe to call twice
+
+Every back end writes 0 A when it is opened, closed, disabled, and when an exception escapes from
+`write_current_a` (the `_safe_write` wrapper), so a broken loop never leaves a current standing.
+Back ends register by name (`drivers.register`) and are chosen by `driver.name` in the config,
+as python-can chooses an interface.
+"""
+from __future__ import annotations
+
+import logging
+from abc import ABC, abstractmethod
+
+log = logging.getLogger(__name__)
+
+
+class DriverError(Exception):
+    """A driver call failed; the message names the call and the code."""
+
+
+class Driver(ABC):
+    """Base class of stage back ends.  Subclasses implement the `_`-prefixed hooks."""
+
+    name = "abstract"
+
+    def __init__(self):
+        self._open = False
+        self._enabled = False
+        self.last_current_a = 0.0
+
+    # ---- what back ends implement -----------------------------------------------------------
+    @abstractmethod
+    def _open_hw(self) -> None: ...
+
+    @abstractmethod
+    def _close_hw(self) -> None: ...
+
+    @abstractmethod
+    def _write_current_hw(self, amperes: float) -> None: ...
+
+    @abstractmethod
+    def read_position_m(self) -> float: ...
+
+    def _enable_hw(self, on: bool) -> None:
+        """Amplifier enable; back ends without an enable line need not override."""
+
+    def faults(self) -> list[str]:
+        return []
+
+    # ---- the fixed behaviour ------------------------------------------------------------------
+    def open(self) -> "Driver":
+        self._open_hw()
+        self._open = True
+        self._safe_write(0.0)
+        return self
+
+    def enable(self) -> None:
+        self._safe_write(0.0)
+        self._enable_hw(True)
+        self._enabled = True
+
+    def disable(self) -> None:
+        self._safe_write(0.0)
+        self._enabled = False
+        self._enable_hw(False)
+
+    def write_current_a(self, amperes: float) -> None:
+        if not self._open:
+            raise DriverError(f"{self.name}: write_current_a on a closed driver")
+        amperes = float(amperes)
+        if amperes != amperes:  # NaN is never written
+            amperes = 0.0
+        self._safe_write(amperes if self._enabled else 0.0)
+
+    def _safe_write(self, amperes: float) -> None:
+        try:
+            self._write_current_hw(amperes)
+            self.last_current_a = amperes
+        except Exception:
+            if amperes != 0.0:
+                try:
+                    self._write_current_hw(0.0)
+                    self.last_current_a = 0.0
+                except Exception:  # nothing more can be done from here; report the first error
+                    log.exception("%s: could not write 0 A after a failed write", self.name)
+            raise
+
+    def close(self) -> None:
+        if not self._open:
+            return
+        try:
+            self._safe_write(0.0)
+            self._enable_hw(False)
+        finally:
+            self._open = False
+            self._enabled = False
+            self._close_hw()
+
+    def __enter__(self):
+        return self.open()
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,29 @@
+"""`khe-stage controller`: the controller process (Enc(Φ̄), pk and sk_h; never sk_d)."""
+from __future__ import annotations
+
+from ..daemon import config
+from ..daemon.controller_server import ControllerServer
+from ..daemon.sdnotify import Notifier
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", required=True, help="controller config (keys.decryption must not be set)")
+    p.add_argument("--attack-socket", help="EXPERIMENT ONLY: enable the local attack test interface on this Unix socket")
+
+
+def main(args) -> int:
+    cfg = config.load(args.config)
+    notifier = Notifier()
+    metrics = None
+    if cfg["metrics"]["enabled"]:
+        from ..daemon.metrics import ControllerMetrics
+
+        metrics = ControllerMetrics.serve(cfg)
+    server = ControllerServer(cfg, metrics=metrics, notifier=notifier)
+    if args.attack_socket:
+        from .attack import AttackInterface
+
+        AttackInterface(server, args.attack_socket).start()
+    server.serve_forever(ready=lambda: notifier.ready(f"serving on {cfg['transport']['address']}"))
+    notifier.stopping()
+    return 0

@@ -1,0 +1,42 @@
+"""`khe-stage daemon`: the plant-side 10 ms loop, as a long-running service."""
+from __future__ import annotations
+
+import logging
+
+from ..daemon import config
+from ..daemon.cyclelog import write_summary
+from ..daemon.plant_service import make_plant_loop
+from ..daemon.sdnotify import Notifier
+
+log = logging.getLogger("khe_stage.daemon")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", required=True)
+    p.add_argument("--duration", type=float, help="seconds to run (default: reference.duration_s; 0 = until stopped)")
+    p.add_argument("--summary", help="write the run summary JSON here on exit")
+
+
+def main(args) -> int:
+    cfg = config.load(args.config)
+    notifier = Notifier()
+    metrics = None
+    if cfg["metrics"]["enabled"]:
+        from ..daemon.metrics import DaemonMetrics
+
+        metrics = DaemonMetrics.serve(cfg)
+    loop, cyclelog = make_plant_loop(cfg, cfg["daemon"]["log_csv"], metrics=metrics, notifier=notifier)
+    duration = cfg["reference"]["duration_s"] if args.duration is None else args.duration
+    if duration == 0:
+        duration = 10 * 365 * 24 * 3600.0  # a service runs until SIGTERM
+    try:
+        with loop.driver:
+            summary = loop.run(duration)
+    finally:
+        if cyclelog is not None:
+            cyclelog.close()
+        notifier.stopping()
+    log.info("daemon done: %d cycles, %d deadline misses, %d zeroed", summary["cycles"], summary["deadline_misses"], summary["zeroed_cycles"])
+    if args.summary:
+        write_summary(args.summary, summary)
+    return 0
