@@ -32,6 +32,10 @@ DOB-based PID (paper eq. "ctrl2"): x = [x_c, x_d] ∈ R⁵, ξ = [x; v] ∈ R⁷
     Φ = [[A, B], [C, D]],  A = [[A_c, 0], [B_d, A_d]],  B = [[B_c], [C_d]],
     C = [C_c, 0, 0, 1],  D = D_c.
 
+**Decision (paper inconsistency, integral).**  The prose defines w(t) = w(t−1) + T_s e(t−1), but
+the printed A_c, B_c, D_c (k contains K_i T_s) implement u_c = K_p e + K_i (w(t−1) + T_s e(t)) +
+K_d (e − e(t−1))/T_s, i.e. w(t) = w(t−1) + T_s e(t).  We follow the matrices (and the printed Φ).
+
 Conventional PID: x = x_c, ξ = [e(t−1), w(t−1), r, y], Φ = [[A_c, B_c], [C_c, D_c]] (3×4).
 """
 from __future__ import annotations

@@ -337,7 +337,7 @@ class PlantLoop:
             if self.client.connected:
                 self._pre_phase(0, self.clock(), seq=seq)
                 self.crypto.refill()
-        t_start = self.clock() + self.Ts
+        t_start = self.t_start = self.clock() + self.Ts
         self.pre = self._pre_phase(0, t_start - self.Ts)
         self.crypto.refill()
         realtime.freeze_gc(rt["gc_freeze"])

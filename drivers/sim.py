@@ -41,6 +41,7 @@ class SimDriver(Driver):
 
     def _open_hw(self) -> None:
         self._t = self.clock()
+        self._unwrap.update(self.stage.counts() & 0xFFFFFFFF)  # start tracking the wrap from here
 
     def _close_hw(self) -> None:
         self._sync()

@@ -1,0 +1,34 @@
+# The conventional encrypted PID of the paper (Miyamoto et al.) on the simulated stage (friction on).
+# Every key, its unit and default: README, "Configuration reference".
+controller:
+  kind: pid
+  Ts: 0.01                 # s
+  gains: {Kp: 12.0, Ki: 0.25, Kd: 0.030}
+  observer: {Lx: [2.7118, 199.2800], Ld: -380.4456}
+plant:                     # design model: the paper's printed A_p, B_p (ZOH of 28.288/(s(s+34)) at 10 ms)
+  Ap: [[1.0, 0.0085], [0.0, 0.7118]]
+  Bp: [0.0013, 0.2398]
+  Cp: [1.0, 0.0]
+crypto:
+  gamma_phi: 1.0e15
+  gamma_xi: 1.0e16
+  u_bound_amperes: 10.0
+keys:
+  public: ../run/keys/pk.json
+  decryption: ../run/keys/skd.json
+  homomorphic: ../run/keys/skh.json
+  enc_phi: ../run/keys/phi-pid.enc.json
+  bits: 120
+transport:
+  address: unix:/tmp/khe-stage-controller-pid.sock
+daemon:
+  reply_deadline_s: 0.006
+  on_fault: resume
+reference:
+  profile: paper
+  duration_s: 10.0
+driver:
+  name: sim
+  sim:
+    coulomb_friction_amperes: 0.02
+    static_friction_amperes: 0.024

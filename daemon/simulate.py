@@ -1,0 +1,66 @@
+"""Closed-loop simulation in virtual time: the stage model stepped exactly T_s per cycle.
+
+No sockets and no wall clock: the controller's output is applied at the sampling instant and held
+for T_s, the loop the paper's design assumes.  With ``encrypted=True`` every cycle goes through
+Enc, Eval (ControllerEngine) and Dec+ (PlantCrypto) in this process, so the encrypted and the
+plaintext trajectories can be compared step by step; the real-time run (`khe-stage run`) is what
+measures timing.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import config, encrypted_product, khe_textbook
+from .reference import Reference
+
+
+class VirtualClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def simulate(cfg: dict, encrypted: bool = False, keyset=None, steps: int | None = None) -> dict:
+    """Trajectories {t_s, r_m, y_m, u_a, dhat_a} of the configured loop on the simulated stage."""
+    from ..drivers.sim import SimDriver
+
+    design = config.controller_design(cfg)
+    Phi = design.Phi
+    Ts = cfg["controller"]["Ts"]
+    ref = Reference.from_config(cfg["reference"])
+    n = steps if steps is not None else int(round(cfg["reference"]["duration_s"] / Ts))
+    clock = VirtualClock()
+    drv = SimDriver.from_config(cfg["driver"], clock=clock)
+    if encrypted:
+        pk, skd, skh = keyset or khe_textbook.gen(cfg["keys"]["bits"])
+        gp, gx = cfg["crypto"]["gamma_phi"], cfg["crypto"]["gamma_xi"]
+        encrypted_product.check_overflow(pk.q, Phi.tolist(), gp, gx, config.xi_bounds(cfg))
+        plant = encrypted_product.PlantCrypto(pk, skd, gp, gx, Phi.shape[1])
+        engine = encrypted_product.ControllerEngine(pk, skh, encrypted_product.encrypt_matrix(pk, Phi.tolist(), gp))
+    x = np.zeros(design.n_state)
+    out = {"t_s": [], "r_m": [], "y_m": [], "u_a": [], "dhat_a": []}
+    with drv:
+        drv.enable()
+        for k in range(n):
+            t = k * Ts
+            y = drv.read_position_m()
+            r = ref(t)
+            xi = np.concatenate([x, [r, y]])
+            if encrypted:
+                vxi = engine.verify_xi(plant.encrypt_xi(xi))
+                res = plant.dec_plus({i: engine.evaluate_row(i, vxi) for i in range(engine.m)})
+                if not res.ok:
+                    raise RuntimeError(f"⊥ in an attack-free simulation: {res.bottoms}")
+                psi = np.array([res.values[i] for i in range(engine.m)])
+                engine.refill()
+                plant.refill()
+            else:
+                psi = Phi @ xi
+            u, x = psi[design.u_row], psi[: design.n_state]
+            drv.write_current_a(u)
+            for key, v in zip(out, (t, r, y, u, x[4] if design.kind == "dob_pid" else np.nan)):
+                out[key].append(float(v))
+            clock.t += Ts
+    return out

@@ -1,0 +1,182 @@
+"""The daemon and the controller as real processes on a real socket, with the simulated stage."""
+import json
+import math
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from helpers import rows_of, start_controller, write_config
+from khe_stage.daemon import config, protocol
+from khe_stage.daemon.encrypted_product import PlantCrypto
+from khe_stage.daemon.keyfiles import load_decryption_key, load_public_key
+from khe_stage.daemon.plant_service import make_plant_loop
+from khe_stage.tools.mitm import Mitm
+
+
+def test_clean_10_s_run_end_to_end(tmp_path):
+    cfg = write_config(tmp_path)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "run", "--config", str(cfg), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    rows = rows_of(out / "log.csv")
+    assert len(rows) == summary["cycles"] >= 950  # a skipped cycle after an overrun has no row
+    assert summary["detections"] == [] and not any("bottom" in row["fault"] for row in rows)
+    assert summary["rho"] < 3.5e-3  # the DOB-PID tracks (the plain PID reaches about 4.0e-3)
+    for key in ("p50", "p99", "max"):
+        assert summary["latency_ms"][key] > 0 and summary["cycle_ms"][key] > 0
+    # the controller process never saw the decryption key
+    ctl = (out / "controller.yaml").read_text()
+    assert "skd.json" not in ctl
+    assert summary["controller_exit_code"] == 0  # it stopped cleanly on SIGTERM
+
+
+def test_controller_refuses_a_config_with_the_decryption_key(tmp_path, keyset):
+    cfg = write_config(tmp_path, keyset=keyset)
+    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "controller", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "must never hold the decryption key" in r.stderr
+
+
+def run_loop(cfg_path, seconds, tmp_path, during=None):
+    cfg = config.load(cfg_path)
+    loop, log = make_plant_loop(cfg, tmp_path / "log.csv")
+    worker = threading.Thread(target=during, args=(loop,), daemon=True) if during else None
+    if worker:
+        worker.start()
+    try:
+        with loop.driver:
+            summary = loop.run(seconds)
+    finally:
+        log.close()
+    if worker:
+        worker.join(30)
+    return loop, summary, rows_of(tmp_path / "log.csv")
+
+
+def test_controller_killed_mid_run_goes_to_zero_and_recovers(tmp_path, keyset):
+    cfg_path = write_config(tmp_path, keyset=keyset, daemon={"reconnect_initial_s": 0.02, "reconnect_max_s": 0.2})
+    ctl = start_controller(tmp_path, cfg_path)
+    events = {}
+
+    def chaos(loop):
+        time.sleep(1.5)
+        events["kill"] = time.monotonic()
+        ctl.proc.send_signal(signal.SIGKILL)
+        ctl.proc.wait()
+        time.sleep(0.5)
+        events["restart"] = time.monotonic()
+        events["ctl2"] = start_controller(tmp_path, cfg_path)
+
+    try:
+        loop, summary, rows = run_loop(cfg_path, 5.0, tmp_path, chaos)
+    finally:
+        ctl.stop()
+        events.get("ctl2") and events["ctl2"].stop()
+    Ts = 0.01
+    k_kill = math.ceil((events["kill"] - loop.t_start) / Ts)
+    by_k = {int(r["k"]): r for r in rows}
+    # within one cycle of the kill the current is exactly 0 A, for as long as the controller is gone
+    first = by_k[k_kill + 1]
+    assert float(first["u_a"]) == 0.0 and first["fault"].startswith(("lost", "timeout"))
+    k_back = math.ceil((events["restart"] - loop.t_start) / Ts)
+    for k in range(k_kill + 1, k_back):
+        if k in by_k:
+            assert float(by_k[k]["u_a"]) == 0.0 and by_k[k]["zeroed"] == "1"
+    # the loop survived, reconnected and resumed
+    resumed = [r for r in rows if int(r["k"]) > k_back and not r["fault"]]
+    assert len(resumed) > 100 and any(float(r["u_a"]) != 0.0 for r in resumed)
+    assert int(rows[-1]["k"]) >= 495
+
+
+def test_a_reply_that_misses_its_deadline_gives_zero_current(tmp_path, keyset):
+    cfg_path = write_config(tmp_path, keyset=keyset)
+    ctl = start_controller(tmp_path, cfg_path)
+    proxy_addr = f"unix:{tmp_path / 'proxy.sock'}"
+    proxy_cfg = write_config(tmp_path, keyset=keyset, transport={"address": proxy_addr})
+    cfg = config.load(proxy_cfg)
+    mitm = Mitm(proxy_addr, f"unix:{tmp_path / 'ctl.sock'}", [{"kind": "delay", "seconds": 0.008, "t0_s": 1.0, "t1_s": 1.1}],
+                pk=load_public_key(cfg["keys"]["public"])).start()
+    try:
+        _, summary, rows = run_loop(proxy_cfg, 2.0, tmp_path)
+    finally:
+        mitm.stop()
+        ctl.stop()
+    late = [r for r in rows if 1.0 <= float(r["t_s"]) < 1.1]
+    assert late and all(float(r["u_a"]) == 0.0 and r["fault"].startswith("timeout") for r in late)
+    after = [r for r in rows if float(r["t_s"]) >= 1.5]
+    assert sum(1 for r in after if not r["fault"]) >= 0.9 * len(after)
+    assert summary["deadline_misses"] >= len(late)
+
+
+def _raw(tmp_path):
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(5)
+    s.connect(str(tmp_path / "ctl.sock"))
+    return s
+
+
+def _expect_error(s, code):
+    ftype, _, payload = protocol.read_frame(s, 1 << 20)
+    assert ftype == protocol.ERROR and protocol.parse_error(payload)[0] == code
+
+
+def _closed(s):
+    try:
+        return s.recv(1) == b""
+    except OSError:
+        return True
+
+
+def test_garbage_oversized_truncated_and_out_of_sequence_frames(tmp_path, keyset):
+    cfg_path = write_config(tmp_path, keyset=keyset)
+    ctl = start_controller(tmp_path, cfg_path)
+    cfg = config.load(cfg_path)
+    pk = load_public_key(cfg["keys"]["public"])
+    try:
+        s = _raw(tmp_path)
+        s.sendall(b"GET / HTTP/1.0\r\n\r\n")  # garbage: wrong magic
+        _expect_error(s, protocol.E_MAGIC)
+        assert _closed(s)
+
+        s = _raw(tmp_path)
+        s.sendall(struct.pack(">2sBBII", b"KS", 1, protocol.EVAL, 1, 1 << 30))  # 1 GiB frame announced
+        _expect_error(s, protocol.E_TOO_LARGE)
+        assert _closed(s)
+
+        s = _raw(tmp_path)
+        s.sendall(struct.pack(">2sBBII", b"KS", 1, protocol.EVAL, 1, 100) + b"x" * 10)
+        s.close()  # truncated: the server must just drop it
+
+        s = _raw(tmp_path)
+        hello = protocol.Hello(pk.width, 6, 7, pk.fingerprint())
+        s.sendall(protocol.frame(protocol.HELLO, 0, hello.pack()))
+        assert protocol.read_frame(s, 1 << 20)[0] == protocol.HELLO_OK
+        s.sendall(protocol.frame(protocol.EVAL, 5, b"\x01\x05\x01\x06" + b"short"))  # malformed payload
+        _expect_error(s, protocol.E_MALFORMED)
+        s.sendall(protocol.frame(0x33, 6, b""))  # unknown type
+        _expect_error(s, protocol.E_TYPE)
+        # the same connection still serves a valid request ...
+        plant = PlantCrypto(pk, load_decryption_key(cfg["keys"]["decryption"], pk), 1e15, 1e16, 7)
+        req = protocol.pack_eval([5, 0, 1, 2, 3, 4], [6], plant.encrypt_xi([0.01]), pk.width)
+        s.sendall(protocol.frame(protocol.EVAL, 7, req))
+        ftype, seq, payload = protocol.read_frame(s, 1 << 20)
+        part = protocol.unpack_part(payload, 1, pk.width)
+        assert ftype == protocol.EVAL_PART and seq == 7 and list(part.rows) == [5] and not part.eval_bottoms
+        assert plant.dec_plus(part.rows, [6]).ok
+        protocol.read_frame(s, 1 << 20)  # the state-rows part
+        # ... and refuses a replayed (out-of-sequence) request
+        s.sendall(protocol.frame(protocol.EVAL, 7, req))
+        _expect_error(s, protocol.E_SEQUENCE)
+        s.close()
+        assert ctl.proc.poll() is None  # still running after all of it
+    finally:
+        assert ctl.stop() == 0
