@@ -154,6 +154,20 @@ SCHEMA = Section(
             },
             "the plant-side loop",
         ),
+        "controller_process": Section(
+            {
+                "realtime": Section(
+                    {
+                        "required": Key("bool", "stop if a realtime setting is refused (else warn)", False),
+                        "priority": Key("int", "SCHED_FIFO priority, 0 = leave the scheduler alone", 0, min=0, max=99),
+                        "cpus": Key("floats", "CPU affinity (list of CPU numbers), empty = all", []),
+                        "mlockall": Key("bool", "lock the process's memory", False),
+                        "gc_freeze": Key("bool", "freeze the garbage collector while serving", True),
+                    }
+                ),
+            },
+            "the controller process's own settings",
+        ),
         "metrics": Section(
             {
                 "enabled": Key("bool", "serve Prometheus metrics", False),
@@ -173,8 +187,46 @@ SCHEMA = Section(
             {
                 "name": Key("str", "back end: sim, pex, can (or a registered lab driver)", "sim"),
                 "sim": _stage_section(),
-                "pex": Section({}, "Interface PEX boards (see README)", optional=True, open=True),
-                "can": Section({}, "CANopen CiA 402 drive (see README)", optional=True, open=True),
+                "pex": Section(
+                    {
+                        "da_library": Key("str", "DA library (GPG-3300)", "libgpg3300.so"),
+                        "counter_library": Key("str", "counter library (GPG-6204)", "libgpg6204.so"),
+                        "da_device": Key("int", "DA board device number", 1, min=0),
+                        "da_channel": Key("int", "DA channel of the torque command (1-based)", 1, min=1),
+                        "da_range": Key("str", "DA output range", "bipolar_10v", choices=("bipolar_10v", "bipolar_5v")),
+                        "da_bits": Key("int", "DA resolution (checked against the board)", 16, "bits", min=1, max=32),
+                        "amperes_per_volt": Key("float", "amplifier scale: I_max / 8 V · PC13/100 for MR-J5-A", 0.45, "A/V", min=0),
+                        "current_polarity": Key("int", "+1, or −1 to flip the current's sign", 1, choices=(1, -1)),
+                        "max_current_amperes": Key("float", "software clamp on the command", 3.6, "A", min=0),
+                        "counter_device": Key("int", "counter board device number", 1, min=0),
+                        "counter_channel": Key("int", "counter channel (1-based)", 1, min=1),
+                        "counter_open_flags": Key("int", "PencOpen flags: 0 exclusive, 2 shared", 0, choices=(0, 2)),
+                        "counter_mode": Key("int", "PencSetMode mode: 0x06 = A/B ×4, 0x05 ×2, 0x04 ×1", 6, choices=(4, 5, 6)),
+                        "counter_direction": Key("int", "PencSetMode direction: 0 up, 1 down", 0, choices=(0, 1)),
+                        "reset_counter_on_open": Key("bool", "zero the count when the daemon starts", True),
+                        "position_sign": Key("int", "+1, or −1 to flip the axis in software", 1, choices=(1, -1)),
+                        "counts_per_rev": Key("int", "counts per motor revolution as the board counts them", 67108864, "counts", min=1),
+                        "lead_m": Key("float", "ball-screw lead", 0.010, "m/rev", min=0),
+                    },
+                    "Interface PEX boards on the stage PC (driver 'pex')",
+                ),
+                "can": Section(
+                    {
+                        "interface": Key("str", "python-can interface (socketcan, virtual, ...)", "socketcan"),
+                        "channel": Key("str", "bus channel (can0, or a virtual bus name)", "can0"),
+                        "bitrate": Key("int", "bit rate (ignored by socketcan; set with ip link)", 1000000, "bit/s", min=1),
+                        "node_id": Key("int", "CANopen node id of the drive", 1, min=1, max=127),
+                        "rated_current_amperes": Key("float", "current at 1000 ‰ of the target-torque object", 1.2, "A", min=0),
+                        "max_current_amperes": Key("float", "software clamp on the command", 3.6, "A", min=0),
+                        "counts_per_rev": Key("int", "position-actual counts per revolution", 67108864, "counts", min=1),
+                        "lead_m": Key("float", "ball-screw lead", 0.010, "m/rev", min=0),
+                        "position_sign": Key("int", "+1, or −1 to flip the axis", 1, choices=(1, -1)),
+                        "reply_timeout_s": Key("float", "wait for the drive's PDO after SYNC", 0.002, "s", min=1e-4),
+                        "sdo_timeout_s": Key("float", "wait for an SDO answer", 0.5, "s", min=1e-3),
+                        "simulate_drive": Key("bool", "run a simulated drive node on the bus (tests, virtual bus)", False),
+                    },
+                    "CANopen CiA 402 drive in cyclic synchronous torque mode (driver 'can')",
+                ),
             }
         ),
         "experiment": Section(

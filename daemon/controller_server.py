@@ -30,6 +30,8 @@ log = logging.getLogger("khe_stage.controller")
 # A frame whose header has arrived must be complete within this time, or the peer is dropped:
 # a stalled client must not hang the server.
 FRAME_COMPLETION_TIMEOUT_S = 1.0
+# Randomizers prepared between two looks at the socket (each costs ~6 exponentiations).
+REFILL_CHUNK = 4
 
 
 def parse_address(address: str):
@@ -98,7 +100,13 @@ class ControllerServer:
     def serve_forever(self, ready=None) -> None:
         signal.signal(signal.SIGTERM, self.stop)
         signal.signal(signal.SIGINT, self.stop)
+        from . import realtime
+
+        rt = self.cfg["controller_process"]["realtime"]
+        realtime.apply(rt)
+        realtime.bound_gil_handover()
         self.engine.refill()
+        realtime.freeze_gc(rt["gc_freeze"])
         srv = listen(self.address)
         log.info("controller listening on %s (key set %s, %d-bit, Φ %dx%d)", self.address,
                  self.pk.fingerprint(), self.pk.bits, self.engine.m, self.engine.n)
@@ -141,7 +149,13 @@ class ControllerServer:
         last_seq = -1
         hello = None
         while not self._stop:
-            r, _, _ = select.select([conn], [], [], 0.2)
+            r, _, _ = select.select([conn], [], [], 0.0)
+            # Idle time: prepare the next randomizers a few at a time, going back to the socket
+            # between chunks so a request never waits behind precomputation.
+            while not r and not self.engine.refill(budget=REFILL_CHUNK):
+                r, _, _ = select.select([conn], [], [], 0.0)
+            if not r:
+                r, _, _ = select.select([conn], [], [], 0.2)
             if self.notifier:
                 self.notifier.watchdog()
             if not r:
@@ -167,7 +181,6 @@ class ControllerServer:
                         raise protocol.ProtocolError(protocol.E_SEQUENCE, f"seq {seq} not after {last_seq}")
                     last_seq = seq
                     self._eval(conn, seq, payload)
-                    self.engine.refill()  # idle time: the next period's randomizers
                 else:
                     raise protocol.ProtocolError(protocol.E_TYPE, f"unknown frame type 0x{ftype:02x}")
             except protocol.ProtocolError as exc:
@@ -200,13 +213,12 @@ class ControllerServer:
             if vxi[q][t] is BOTTOM or self.engine.verified_phi(i, j, t) is BOTTOM
         ]
         w = self.pk.width
-        first, rest = rows[:1], rows[1:]
-        for part, group in enumerate((first, rest)):
-            if not group:
-                continue
-            out = {i: self.engine.evaluate_row(i, vxi, cols) for i in group}
+        # One part per row, in the plant's order: the plant decrypts row i while row i+1 is
+        # evaluated here, and actuates as soon as the first (u) row is in.
+        for part, i in enumerate(rows):
+            out = {i: self.engine.evaluate_row(i, vxi, cols)}
             forced = self._compute_anyway(out, cols, enc_xi) if (bottoms and self.ignore_detection) else None
-            last = part == 1 or not rest
+            last = part == len(rows) - 1
             conn.sendall(protocol.frame(protocol.EVAL_PART, seq, protocol.pack_part(part, last, bottoms, out, w, forced)))
         if self.metrics:
             self.metrics.request_done(time.perf_counter() - t0, bottoms)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 COLUMNS = [
     "k", "t_s", "r_m", "y_m", "u_a", "u_check_a", "u_plain_a", "dhat_a", "e_m",
-    "enc_ms", "wait_u_ms", "dec_ms", "latency_ms", "pre_ms", "cycle_ms",
+    "enc_ms", "wait_u_ms", "dec_ms", "latency_ms", "pre_ms", "pre_wait_ms", "pre_dec_ms", "cycle_ms",
     "start_jitter_ms", "zeroed", "ignored", "fault", "bottoms", "enc_y1", "enc_y2",
 ]
 FLUSH_EVERY_S = 0.5
@@ -119,7 +119,7 @@ def summarize(rows: list[dict], period_s: float, deadline_misses: int, overruns:
         "cycle_ms": _quantiles([r["cycle_ms"] for r in rows if r.get("cycle_ms") is not None]),
         "phase_ms": {
             name: _quantiles([r[name] for r in rows if r.get(name) is not None])
-            for name in ("enc_ms", "wait_u_ms", "dec_ms", "pre_ms", "start_jitter_ms")
+            for name in ("enc_ms", "wait_u_ms", "dec_ms", "pre_ms", "pre_wait_ms", "pre_dec_ms", "start_jitter_ms")
         },
         "detections": detection_episodes(rows),
     }

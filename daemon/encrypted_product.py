@@ -215,15 +215,21 @@ class ControllerEngine:
             self._verified[i][j][t] = v
         return v[1]
 
-    def refill(self) -> None:
-        """Offline: a prepared (randomized, Φ-folded) Eval for every component lacking one."""
+    def refill(self, budget: int | None = None) -> bool:
+        """Offline: a prepared (randomized, Φ-folded) Eval for every component lacking one, or
+        for at most ``budget`` of them.  Returns True when nothing is left to prepare."""
         for i in range(self.m):
             for j in range(self.n):
                 for t in range(2):
                     if self._prepared[i][j][t] is None:
+                        if budget is not None:
+                            if budget <= 0:
+                                return False
+                            budget -= 1
                         vp = self.verified_phi(i, j, t)
                         if vp is not BOTTOM:
                             self._prepared[i][j][t] = self.khe.prepare(vp, self.khe.randomizers(1)[0])
+        return True
 
     def verify_xi(self, enc_xi) -> list:
         """Verified(Enc(ξ̄_j^θ)) or ⊥ for each given pair: once per request, whatever the number of rows."""

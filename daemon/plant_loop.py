@@ -140,7 +140,7 @@ class PlantLoop:
                 return j
         return None
 
-    def _exchange(self, seq: int, cols: list, values, first_deadline: float, last_deadline: float, on_first=None):
+    def _exchange(self, seq: int, cols: list, values, first_deadline: float, last_deadline: float, on_first=None, after_send=None):
         """One EVAL for the given columns: Enc, send, receive every part, Dec+.
 
         Returns (fault or None, Phase).  ``on_first(phase)`` runs as soon as the first part (the
@@ -154,6 +154,8 @@ class PlantLoop:
         ph.enc_ms = 1e3 * (self.clock() - t0)
         try:
             self.client.send_eval(seq, self.rows_order, cols, enc_xi, self.width)
+            if after_send is not None:
+                after_send()  # own work that overlaps the controller's (the reply is not needed for it)
             deadline = first_deadline
             while True:
                 t1 = self.clock()
@@ -273,7 +275,8 @@ class PlantLoop:
         t_pre = self.clock()
         self.pre = self._pre_phase(k + 1, t_sched)
         row["pre_ms"] = 1e3 * (self.clock() - t_pre)
-        self.crypto.refill()
+        row["pre_wait_ms"], row["pre_dec_ms"] = self.pre.wait_ms, self.pre.dec_ms
+        self.crypto.refill()  # a no-op unless the pre-evaluation could not run
         row.update(
             u_a=acted["u"],
             u_check_a=u_check,
@@ -307,7 +310,9 @@ class PlantLoop:
             return ph
         values = list(self.x_check) + [self.reference(k * self.Ts)]
         deadline = t_sched + self.state_deadline
-        f, ph = self._exchange(SEQ_BASE + 2 * k if seq is None else seq, cols, values, deadline, deadline)
+        # The next period's Enc randomizers are prepared while the controller evaluates.
+        f, ph = self._exchange(SEQ_BASE + 2 * k if seq is None else seq, cols, values, deadline, deadline,
+                               after_send=self.crypto.refill)
         ph.k = k
         if f is not None:
             ph.fault = f + ":pre-evaluation"
@@ -320,6 +325,7 @@ class PlantLoop:
         n_cycles = int(round(duration_s / self.Ts))
         rt = self.cfg["daemon"]["realtime"]
         refused = realtime.apply(rt)
+        realtime.bound_gil_handover()
         signal.signal(signal.SIGTERM, self.stop)
         signal.signal(signal.SIGINT, self.stop)
         signal.signal(signal.SIGUSR1, self.rearm)

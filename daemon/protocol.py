@@ -24,7 +24,7 @@ Frame types and payloads:
          seq must be larger than every earlier EVAL's seq on this connection.
          (The plant sends the columns it knows before sampling, x̌(t) and r(t), ahead of time,
          and only y(t) at the sampling instant; see plant_loop.)
-    0x82 EVAL_PART     controller → plant, one or more per EVAL, in the requested row order
+    0x82 EVAL_PART     controller → plant, one per requested row, in the requested order
          u8 part, u8 last (1 on the final part), u16 e, then e entries (u8 i, u8 j, u8 θ) (1-based):
          every component, in the request's columns and all rows, for which Eval returned ⊥
          (repeated in each part, so the plant knows of any ⊥ before it actuates);

@@ -49,6 +49,18 @@ def apply(rt: dict) -> list[str]:
     return refused
 
 
+# Python hands the GIL between threads only every "switch interval" (5 ms by default): a log or
+# metrics thread that holds it when the loop's reply arrives would delay the loop by up to that.
+# 0.2 ms bounds the delay at a small cost in throughput for the helper threads.
+GIL_SWITCH_INTERVAL_S = 0.0002
+
+
+def bound_gil_handover() -> None:
+    import sys
+
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+
+
 def freeze_gc(enabled: bool) -> None:
     """Move everything allocated so far out of the collector's reach and stop automatic runs,
     so that no collection pause lands inside a cycle (the loop collects between runs instead)."""

@@ -172,7 +172,9 @@ def test_garbage_oversized_truncated_and_out_of_sequence_frames(tmp_path, keyset
         part = protocol.unpack_part(payload, 1, pk.width)
         assert ftype == protocol.EVAL_PART and seq == 7 and list(part.rows) == [5] and not part.eval_bottoms
         assert plant.dec_plus(part.rows, [6]).ok
-        protocol.read_frame(s, 1 << 20)  # the state-rows part
+        for row in range(5):  # then one part per state row, the last one flagged
+            part = protocol.unpack_part(protocol.read_frame(s, 1 << 20)[2], 1, pk.width)
+            assert list(part.rows) == [row] and part.last == (row == 4)
         # ... and refuses a replayed (out-of-sequence) request
         s.sendall(protocol.frame(protocol.EVAL, 7, req))
         _expect_error(s, protocol.E_SEQUENCE)
