@@ -83,7 +83,7 @@ class Mitm:
             self.applied.append((cycle_of_seq(seq), r["kind"]))
         return protocol.frame(ftype, seq, protocol.pack_eval(rows, cols, enc_xi, self._width()))
 
-    def _reply(self, head: bytes, payload: bytes, cols_of: dict) -> list[bytes] | None:
+    def _reply(self, head: bytes, payload: bytes, cols_of: dict, arrived: float) -> list[bytes] | None:
         """The frames to send the plant instead of this one (None: send nothing now)."""
         _, _, ftype, seq, _ = protocol.HEADER.unpack(head)
         k = cycle_of_seq(seq)
@@ -108,8 +108,8 @@ class Mitm:
             self.applied.append((k, r["kind"]))
             if r["kind"] == "drop":
                 return None
-            if r["kind"] == "delay":
-                time.sleep(r["seconds"])
+            if r["kind"] == "delay":  # each frame leaves `seconds` after it arrived
+                self._due = arrived + r["seconds"]
             if r["kind"] == "replay":
                 old = self.recorded.get((r["source_cycle"], seq % 2))
                 if old:
@@ -160,13 +160,35 @@ class Mitm:
             dst.close()
 
     def _pump_replies(self, src, dst, cols_of) -> None:
+        """Read replies as they come (timestamped on arrival); a second thread sends each when due."""
+        import queue
+
+        out: queue.SimpleQueue = queue.SimpleQueue()
+
+        def sender():
+            while True:
+                item = out.get()
+                if item is None:
+                    return
+                due, frames = item
+                time.sleep(max(0.0, due - time.monotonic()))
+                try:
+                    for f in frames:
+                        dst.sendall(f)
+                except OSError:
+                    return
+
+        threading.Thread(target=sender, daemon=True).start()
         try:
             while True:
                 head, payload = _read(src)
-                out = self._reply(head, payload, cols_of)
-                for f in out or []:
-                    dst.sendall(f)
+                arrived = time.monotonic()
+                self._due = arrived
+                frames = self._reply(head, payload, cols_of, arrived)
+                if frames:
+                    out.put((self._due, frames))
         except (OSError, protocol.ProtocolError, ConnectionError):
+            out.put(None)
             src.close()
             dst.close()
 
