@@ -59,6 +59,9 @@ def main(argv=None) -> int:
         ("controller", "controller_cmd", "run the controller process (Enc(Φ̄), pk, sk_h only)"),
         ("daemon", "daemon_cmd", "run the plant-side 10 ms daemon"),
         ("run", "run_cmd", "run one experiment: controller process + daemon, then log and summary"),
+        ("attack", "attack", "EXPERIMENT ONLY: falsify an Enc(Φ̄) component through the controller's attack interface"),
+        ("mitm", "mitm", "EXPERIMENT ONLY: man-in-the-middle proxy between daemon and controller"),
+        ("experiment", "experiment", "the paper's experiments on the simulated stage, with figures and report.md"),
     ):
         p = sub.add_parser(name, help=helptext)
         mod = __import__(f"khe_stage.tools.{module}", fromlist=["add_arguments", "main"])

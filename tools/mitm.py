@@ -196,3 +196,30 @@ class Mitm:
 def part_index(frame: bytes) -> int:
     """The part number of an EVAL_PART frame (0 for anything else)."""
     return frame[12] if protocol.HEADER.unpack(frame[:12])[2] == protocol.EVAL_PART and len(frame) > 12 else 0
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", required=True, help="the daemon's config (for pk, T_s and Φ's shape)")
+    p.add_argument("--listen", required=True, help="address the daemon connects to (unix:PATH)")
+    p.add_argument("--upstream", required=True, help="the controller's address (unix:PATH)")
+    p.add_argument("--rules", required=True, help="JSON file: a list of rules (see module docstring)")
+
+
+def main(args) -> int:
+    import json as _json
+
+    from ..daemon import config as _config, keyfiles
+
+    cfg = _config.load(args.config)
+    design = _config.controller_design(cfg)
+    pk = keyfiles.load_public_key(cfg["keys"]["public"])
+    rules = _json.loads(open(args.rules).read())
+    m, n = design.Phi.shape
+    proxy = Mitm(args.listen, args.upstream, rules, cfg["controller"]["Ts"], pk, m, n).start()
+    log.warning("MITM proxy %s -> %s with %d rules; Ctrl-C stops", args.listen, args.upstream, len(rules))
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        proxy.stop()
+    return 0

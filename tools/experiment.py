@@ -1,0 +1,234 @@
+"""`khe-stage experiment`: the paper's experiments on the simulated stage, with figures and a report.
+
+Six real-time runs, each with the controller in its own process (`run_cmd.run`):
+
+    tracking_dob_pid    encrypted DOB-based PID, the paper's reference profile
+    tracking_pid        encrypted conventional PID (for ρ(e) and the quantization error)
+    case1_detect        attack case 1 (Φ61, θ = 2, λ = 12, 5–10 s), detection on
+    case1_ignore        the same with detection ignored (experiment flag)
+    case2_detect        attack case 2 (Φ55, θ = 2, λ = 2, 5–10 s), detection on
+    case2_ignore        the same with detection ignored
+
+It writes each run's log.csv and summary.json under DIR/<run>/, the figures
+(DIR/fig_tracking.png, DIR/fig_attacks.png, DIR/fig_error_symbols.png) and DIR/report.md with
+this run's numbers beside the paper's.
+"""
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import sys
+from pathlib import Path
+
+from ..daemon import config
+from ..daemon.errors import UserError
+from .run_cmd import run
+
+PAPER = {"rho_dob_pid": 2.669e-3, "rho_pid": 3.737e-3, "detection_t_s": 5.00,
+         "case1": [6, 1, 2], "case2": [5, 5, 2]}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", required=True, help="the DOB-PID config (config/sim-dob-pid.yaml)")
+    p.add_argument("--pid-config", help="the conventional PID config (default: sim-pid.yaml beside --config)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--only", help="comma-separated subset of runs (default: all six)")
+
+
+def _runs(dob_cfg: dict, pid_cfg: dict, config_dir: Path) -> list[tuple[str, dict, str | None]]:
+    case1, case2 = str(config_dir / "attack-case1.yaml"), str(config_dir / "attack-case2.yaml")
+
+    def ignoring(cfg):
+        c = copy.deepcopy(cfg)
+        c["experiment"] = {"ignore_detection": True}
+        return c
+
+    return [
+        ("tracking_dob_pid", dob_cfg, None),
+        ("tracking_pid", pid_cfg, None),
+        ("case1_detect", dob_cfg, case1),
+        ("case1_ignore", ignoring(dob_cfg), case1),
+        ("case2_detect", dob_cfg, case2),
+        ("case2_ignore", ignoring(dob_cfg), case2),
+    ]
+
+
+def _load_log(path: Path) -> dict:
+    cols: dict = {}
+    with open(path) as fh:
+        for row in csv.DictReader(fh):
+            for k, v in row.items():
+                cols.setdefault(k, []).append(v)
+    num = {}
+    for k, vals in cols.items():
+        try:
+            num[k] = [float(v) if v not in ("", None) else float("nan") for v in vals]
+        except ValueError:
+            num[k] = vals
+    return num
+
+
+def _error_symbol_map(log: dict, theta: int):
+    """rows: components 51…57, 61…67 (row i, column j of Φ); cells 1 where ⊥ was reported."""
+    comps = [(i, j) for i in (5, 6) for j in range(1, 8)]
+    grid = [[0] * len(log["t_s"]) for _ in comps]
+    for k, b in enumerate(log["bottoms"]):
+        for item in (b or "").split():
+            i, j, t = (int(x) for x in item.partition("@")[0].split("."))
+            if t == theta and (i, j) in comps:
+                grid[comps.index((i, j))][k] = 1
+    return comps, grid
+
+
+def figures(out: Path, logs: dict) -> list[str]:
+    try:
+        import matplotlib
+    except ImportError:
+        raise UserError("figures need matplotlib: pip install 'khe-stage[plot]'") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    made = []
+    d, p = logs.get("tracking_dob_pid"), logs.get("tracking_pid")
+    if d and p:
+        fig, ax = plt.subplots(4, 2, figsize=(11, 12))
+        ax = ax.flat
+        ax[0].plot(d["t_s"], d["r_m"], "k--", label="r")
+        ax[0].plot(d["t_s"], d["y_m"], "r", label="DOB-PID")
+        ax[0].plot(p["t_s"], p["y_m"], "b", label="PID")
+        ax[0].set_title("(a) output y (m)")
+        ax[0].legend()
+        ax[1].plot(d["t_s"], d["u_a"], "r", p["t_s"], p["u_a"], "b")
+        ax[1].set_title("(b) input u (A)")
+        ax[2].plot(d["t_s"], d["e_m"], "r", p["t_s"], p["e_m"], "b")
+        ax[2].set_title("(c) tracking error e (m)")
+        ax[3].plot(d["t_s"], d["dhat_a"], "r")
+        ax[3].set_title("(d) estimated disturbance d̂ (A)")
+        ax[4].plot(d["t_s"], [a - b for a, b in zip(d["u_plain_a"], d["u_check_a"])], "r")
+        ax[4].set_title("(e) quantization error u − ǔ, DOB-PID (A)")
+        ax[5].plot(p["t_s"], [a - b for a, b in zip(p["u_plain_a"], p["u_check_a"])], "b")
+        ax[5].set_title("(f) quantization error u − ǔ, PID (A)")
+        ax[6].plot(d["t_s"], d["enc_y1"], "r.", ms=1)
+        ax[6].set_title("(g) ε of Enc(ȳ¹)")
+        ax[7].plot(d["t_s"], d["enc_y2"], "r.", ms=1)
+        ax[7].set_title("(h) ε of Enc(ȳ²)")
+        for a in ax:
+            a.set_xlabel("time (s)")
+            a.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / "fig_tracking.png", dpi=110)
+        plt.close(fig)
+        made.append("fig_tracking.png")
+    runs = [("case1_detect", "r", "cases 1 and 2, detection on"), ("case1_ignore", "b", "case 1, detection ignored"),
+            ("case2_detect", "m", None), ("case2_ignore", "g", "case 2, detection ignored")]
+    if any(r in logs for r, _, _ in runs):
+        fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+        for name, colour, label in runs:
+            if name in logs:
+                lg = logs[name]
+                ax[0].plot(lg["t_s"], lg["y_m"], colour, label=label or "_")
+                ax[1].plot(lg["t_s"], lg["u_a"], colour)
+        for a, title in zip(ax, ("(a) output y (m)", "(b) input u (A)")):
+            a.axvspan(5, 10, color="tab:blue", alpha=0.1)
+            a.set_title(title)
+            a.set_xlabel("time (s)")
+            a.grid(alpha=0.3)
+        ax[0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "fig_attacks.png", dpi=110)
+        plt.close(fig)
+        made.append("fig_attacks.png")
+    if "case1_detect" in logs or "case2_detect" in logs:
+        fig, ax = plt.subplots(2, 2, figsize=(11, 6))
+        for col, name in enumerate(("case1_detect", "case2_detect")):
+            if name not in logs:
+                continue
+            lg = logs[name]
+            for row, theta in enumerate((1, 2)):
+                comps, grid = _error_symbol_map(lg, theta)
+                a = ax[row][col]
+                a.imshow(grid, aspect="auto", interpolation="nearest", cmap="Reds",
+                         extent=[lg["t_s"][0], lg["t_s"][-1], len(comps) - 0.5, -0.5])
+                a.set_yticks(range(len(comps)))
+                a.set_yticklabels([f"Ψ{i}{j}" for i, j in comps], fontsize=6)
+                a.set_title(f"({'cd'[row]}) ⊥ for Enc(Ψ̄^{theta}), {name.split('_')[0]}")
+                a.set_xlabel("time (s)")
+        fig.tight_layout()
+        fig.savefig(out / "fig_error_symbols.png", dpi=110)
+        plt.close(fig)
+        made.append("fig_error_symbols.png")
+    return made
+
+
+def _first_detection(summary: dict):
+    dets = summary.get("detections", [])
+    return (min(d["t"] for d in dets), sorted({tuple(d["component"]) + (d["where"],) for d in dets})) if dets else (None, [])
+
+
+def report(out: Path, summaries: dict, logs: dict, made: list[str]) -> None:
+    lines = ["# khe-stage experiment report", "",
+             "Simulated stage, real-time runs, controller in its own process. Paper values from Aizawa, Emura, Kogiso.", "",
+             "| quantity | this run | paper |", "| --- | --- | --- |"]
+    s = summaries
+    if "tracking_dob_pid" in s:
+        lines.append(f"| ρ(e), encrypted DOB-PID (m) | {s['tracking_dob_pid']['rho']:.4g} | {PAPER['rho_dob_pid']:.4g} |")
+    if "tracking_pid" in s:
+        lines.append(f"| ρ(e), encrypted PID (m) | {s['tracking_pid']['rho']:.4g} | {PAPER['rho_pid']:.4g} |")
+    if "tracking_dob_pid" in s and "tracking_pid" in s:
+        lines.append(f"| ratio DOB-PID / PID | {s['tracking_dob_pid']['rho'] / s['tracking_pid']['rho']:.3f} | "
+                     f"{PAPER['rho_dob_pid'] / PAPER['rho_pid']:.3f} |")
+    for case in ("case1", "case2"):
+        name = f"{case}_detect"
+        if name in s:
+            t, comps = _first_detection(s[name])
+            named = ", ".join(f"Ψ{i}{j}^{th} ({w})" for i, j, th, w in comps) or "none"
+            pc = PAPER[case]
+            lines.append(f"| {case}: first detection (s) | {t if t is None else f'{t:.2f}'} | {PAPER['detection_t_s']:.2f} |")
+            lines.append(f"| {case}: components named | {named} | Ψ{pc[0]}{pc[1]}^{pc[2]} |")
+            lg = logs[name]
+            window = [u for t_, u in zip(lg["t_s"], lg["u_a"]) if 5.0 <= t_ < 10.0]
+            lines.append(f"| {case}: cycles in 5–10 s with u = 0 A | {sum(1 for u in window if u == 0.0)} of {len(window)} | all |")
+        name = f"{case}_ignore"
+        if name in logs:
+            lg = logs[name]
+            dev = max((abs(y - r) for t_, y, r in zip(lg["t_s"], lg["y_m"], lg["r_m"]) if t_ >= 5.0), default=float("nan"))
+            stop = next((t_ for t_, f in zip(lg["t_s"], lg["fault"]) if t_ >= 5.0 and isinstance(f, str) and f.startswith("bounds")), None)
+            lines.append(f"| {case}, detection ignored: max \\|r − y\\| after 5 s (m) | {dev:.4g} | "
+                         f"{'unstable, E-stop at 5.32 s' if case == 'case2' else 'degraded tracking'} |")
+            if stop is not None:
+                lines.append(f"| {case}, detection ignored: bounds tripped (fail-safe, like the E-stop) at (s) | {stop:.2f} | 5.32 |")
+    lines += ["", "Per-run timing (this machine):", "", "| run | cycles | deadline misses | latency p99 (ms) | cycle p99 (ms) |",
+              "| --- | --- | --- | --- | --- |"]
+    for name, sm in s.items():
+        lines.append(f"| {name} | {sm['cycles']} | {sm['deadline_misses']} | {sm['latency_ms']['p99']:.2f} | {sm['cycle_ms']['p99']:.2f} |")
+    lines.append("")
+    for f in made:
+        lines += [f"![{f}]({f})", ""]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+
+
+def main(args) -> int:
+    cfg_path = Path(args.config)
+    dob = config.load(cfg_path)
+    pid = config.load(args.pid_config or cfg_path.parent / "sim-pid.yaml")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    plan = _runs(dob, pid, cfg_path.parent)  # the attack scenarios live beside the configs
+    if args.only:
+        keep = set(args.only.split(","))
+        plan = [p for p in plan if p[0] in keep]
+    summaries, logs = {}, {}
+    for n, (name, cfg, attack) in enumerate(plan, 1):
+        print(f"[{n}/{len(plan)}] {name} ...", file=sys.stderr, flush=True)
+        cfg = copy.deepcopy(cfg)
+        cfg["transport"] = dict(cfg["transport"], address=f"unix:{(out / name / 'ctl.sock').resolve()}")
+        summaries[name] = run(cfg, out / name, attack=attack)
+        logs[name] = _load_log(out / name / "log.csv")
+        sm = summaries[name]
+        print(f"      ρ = {sm['rho']}, zeroed {sm['zeroed_cycles']}, detections {len(sm['detections'])}", file=sys.stderr, flush=True)
+    made = figures(out, logs)
+    report(out, summaries, logs, made)
+    (out / "experiment.json").write_text(json.dumps(summaries, indent=1) + "\n")
+    print(f"report: {out / 'report.md'}")
+    return 0
