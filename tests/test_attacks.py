@@ -1,0 +1,166 @@
+"""Detection and localization under every attack path, end to end on the simulated stage."""
+import random
+
+import pytest
+
+from helpers import rows_of, start_controller, write_config
+from khe_stage.daemon import config, encrypted_product as ep
+from khe_stage.daemon.design import PAPER_PHI
+from khe_stage.daemon.keyfiles import load_public_key
+from khe_stage.daemon.plant_service import make_plant_loop
+from khe_stage.tools.attack import send
+from khe_stage.tools.mitm import Mitm
+
+HOLD = {"profile": "steps", "steps": [[0.0, 0.02]]}  # settle at 2 cm, then attack
+
+
+def run(cfg_path, tmp_path, seconds, attack=None, mitm_rules=None, extra_cfg=None):
+    """Controller process (+ attack interface) and the daemon loop; optional MITM in between."""
+    ctl = start_controller(tmp_path, cfg_path, ["--attack-socket", str(tmp_path / "attack.sock")])
+    proxy = None
+    try:
+        if attack:
+            send(tmp_path / "attack.sock", attack)
+        cfg = config.load(cfg_path)
+        if mitm_rules is not None:
+            addr = f"unix:{tmp_path / 'proxy.sock'}"
+            proxy = Mitm(addr, cfg["transport"]["address"], mitm_rules, pk=load_public_key(cfg["keys"]["public"])).start()
+            cfg["transport"]["address"] = addr
+        loop, log = make_plant_loop(cfg, tmp_path / "log.csv")
+        try:
+            with loop.driver:
+                summary = loop.run(seconds)
+        finally:
+            log.close()
+    finally:
+        if proxy:
+            proxy.stop()
+        ctl.stop()
+    return summary, rows_of(tmp_path / "log.csv"), proxy
+
+
+def window(rows, t0, t1):
+    return [r for r in rows if t0 - 1e-9 <= float(r["t_s"]) < t1 - 1e-9]
+
+
+@pytest.mark.parametrize("component,lam", [([6, 1, 2], 12), ([5, 5, 2], 2)], ids=["case1", "case2"])
+def test_paper_cases_detected_on_the_first_cycle_localized_and_zeroed(tmp_path, keyset, component, lam):
+    cfg = write_config(tmp_path, keyset=keyset, reference=HOLD)
+    attack = {"cmd": "schedule", "component": component, "lam": lam, "t0_s": 1.5, "t1_s": 2.0, "Ts": 0.01}
+    summary, rows, _ = run(cfg, tmp_path, 3.0, attack)
+    dets = summary["detections"]
+    assert dets == [{"t": 1.5, "component": component, "where": "eval"}]  # first attacked cycle, only it
+    inside = window(rows, 1.5, 2.0)
+    assert len(inside) >= 45 and all(float(r["u_a"]) == 0.0 for r in inside)
+    assert all(r["bottoms"] == f"{component[0]}.{component[1]}.{component[2]}@eval" for r in inside)
+    ys = [float(r["y_m"]) for r in inside]
+    assert max(ys) - min(ys) < 1e-3  # the stage holds its position (it was at rest at 2 cm)
+    after = window(rows, 2.1, 3.0)
+    assert sum(1 for r in after if not r["fault"]) >= 0.9 * len(after)  # resumed
+    assert not any(r["bottoms"] for r in window(rows, 0, 1.5) + after)  # no false detection
+
+
+def test_latch_policy_stays_at_zero_after_the_attack(tmp_path, keyset):
+    cfg = write_config(tmp_path, keyset=keyset, reference=HOLD, daemon={"on_fault": "latch"})
+    attack = {"cmd": "schedule", "component": [6, 1, 2], "lam": 12, "t0_s": 1.0, "t1_s": 1.2, "Ts": 0.01}
+    summary, rows, _ = run(cfg, tmp_path, 2.0, attack)
+    after = window(rows, 1.2, 2.0)
+    assert after and all(float(r["u_a"]) == 0.0 and r["fault"] == "latched" for r in after)
+
+
+def test_case2_with_detection_ignored_destabilizes_the_stage(tmp_path, keyset):
+    cfg = write_config(tmp_path, keyset=keyset, reference=HOLD, experiment={"ignore_detection": True})
+    attack = {"cmd": "schedule", "component": [5, 5, 2], "lam": 2, "t0_s": 1.0, "t1_s": 3.0, "Ts": 0.01}
+    summary, rows, _ = run(cfg, tmp_path, 3.0, attack)
+    before = max(abs(float(r["e_m"])) for r in window(rows, 0.8, 1.0))
+    during = [r for r in window(rows, 1.0, 3.0)]
+    worst = max(abs(float(r["e_m"])) for r in during)
+    assert worst > 20 * max(before, 1e-4)  # it runs away ...
+    assert any(r["fault"].startswith("bounds") for r in during)  # ... until the bounds stop it (the E-stop)
+    assert summary["detections"] and all(d["component"] == [5, 5, 2] for d in summary["detections"])
+
+
+def test_case1_with_detection_ignored_degrades_but_stays_stable(tmp_path, keyset):
+    cfg = write_config(tmp_path, keyset=keyset, reference={"profile": "steps", "steps": [[0.0, 0.02], [1.5, 0.04]]},
+                       experiment={"ignore_detection": True})
+    attack = {"cmd": "schedule", "component": [6, 1, 2], "lam": 12, "t0_s": 1.0, "t1_s": 3.0, "Ts": 0.01}
+    summary, rows, _ = run(cfg, tmp_path, 3.0, attack)
+    during = window(rows, 1.0, 3.0)
+    assert not any(r["fault"].startswith("bounds") for r in during)
+    assert sum(1 for r in during if r["ignored"] == "1" and float(r["u_a"]) != 0.0) > 0.9 * len(during)
+    assert abs(float(rows[-1]["e_m"])) < 0.01  # still tracks, if worse
+
+
+def test_every_component_and_several_lambdas_is_detected_and_named(keyset):
+    pk, skd, skh = keyset
+    enc_phi = ep.encrypt_matrix(pk, PAPER_PHI, 10**15)
+    plant = ep.PlantCrypto(pk, skd, 10**15, 10**16, 7)
+    engine = ep.ControllerEngine(pk, skh, ep.EncryptedMatrix([[list(p) for p in r] for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
+    rng = random.Random(5)
+    xi = [0.01, -0.002, 0.02, 0.001, 0.03, 0.02, 0.019]
+    found = 0
+    for i in range(6):
+        for j in range(7):
+            for t in range(2):
+                original = engine.phi[i][j][t]
+                for lam in (2, 12, rng.randrange(2, pk.p - 1)):
+                    engine.phi[i][j][t] = original._replace(eps=original.eps * lam % pk.p)
+                    vxi = engine.verify_xi(plant.encrypt_xi(xi))
+                    res = plant.dec_plus({r: engine.evaluate_row(r, vxi) for r in range(6)})
+                    assert res.bottoms == [(i + 1, j + 1, t + 1, "eval")]
+                    found += 1
+                engine.phi[i][j][t] = original
+    vxi = engine.verify_xi(plant.encrypt_xi(xi))
+    assert plant.dec_plus({r: engine.evaluate_row(r, vxi) for r in range(6)}).ok and found == 84 * 3
+
+
+def test_signal_falsification_on_the_wire_xi_by_eval_psi_by_dec(tmp_path, keyset):
+    cfg = write_config(tmp_path, keyset=keyset, reference=HOLD)
+    rules = [{"kind": "xi_eps", "component": [7, 2], "lam": 4, "t0_s": 1.0, "t1_s": 1.1},
+             {"kind": "psi_eps", "component": [6, 7, 1], "lam": 4, "t0_s": 1.5, "t1_s": 1.6}]
+    summary, rows, proxy = run(cfg, tmp_path, 2.0, mitm_rules=rules)
+    xi_hits = window(rows, 1.0, 1.1)
+    assert all(float(r["u_a"]) == 0.0 for r in xi_hits)
+    assert all(set(r["bottoms"].split()) == {f"{i}.7.2@eval" for i in range(1, 7)} for r in xi_hits)
+    psi_hits = window(rows, 1.5, 1.6)
+    assert all(float(r["u_a"]) == 0.0 and r["bottoms"] == "6.7.1@dec" for r in psi_hits)
+    assert {d["where"] for d in summary["detections"]} == {"eval", "dec"}
+    assert not any(r["bottoms"] for r in window(rows, 0, 1.0) + window(rows, 1.1, 1.5) + window(rows, 1.6, 2.0))
+
+
+def test_dropped_replies_give_zero_current(tmp_path, keyset):
+    cfg = write_config(tmp_path, keyset=keyset, reference=HOLD)
+    summary, rows, _ = run(cfg, tmp_path, 1.5, mitm_rules=[{"kind": "drop", "t0_s": 1.0, "t1_s": 1.05}])
+    hit = window(rows, 1.0, 1.05)
+    assert hit and all(float(r["u_a"]) == 0.0 and r["fault"].startswith("timeout") for r in hit)
+
+
+def test_replay_and_substitution_pass_khe_but_not_the_consistency_check(tmp_path, keyset):
+    # Without the check: a replayed reply and a substituted Φ component go unnoticed by KHE.
+    ref = {"profile": "steps", "steps": [[0.0, 0.0], [0.5, 0.03]]}
+    replay = [{"kind": "replay", "source_cycle": 60, "t0_s": 1.0, "t1_s": 1.05}]
+    substitute = {"cmd": "substitute", "component": [6, 7, 2], "value": -30.0, "gamma_phi": 1e15, "t0_s": 1.5, "t1_s": 1.55, "Ts": 0.01}
+    plain_dir = tmp_path / "plain"
+    plain_dir.mkdir()
+    cfg = write_config(plain_dir, keyset=keyset, reference=ref)
+    summary, rows, proxy = run(cfg, plain_dir, 2.0, substitute, replay)
+    assert any(kind == "replay" for _, kind in proxy.applied)
+    assert summary["detections"] == []  # KHE alone sees nothing
+    checked_dir = tmp_path / "checked"
+    checked_dir.mkdir()
+    cfg = write_config(checked_dir, keyset=keyset, reference=ref, daemon={"consistency_check": True})
+    summary, rows, _ = run(cfg, checked_dir, 2.0, substitute, replay)
+    replayed = window(rows, 1.0, 1.05)
+    assert replayed and all(float(r["u_a"]) == 0.0 and r["fault"] == "consistency" for r in replayed)
+    substituted = window(rows, 1.5, 1.55)
+    assert substituted and all(float(r["u_a"]) == 0.0 and "6.7.2@consistency" in r["bottoms"] for r in substituted)
+    assert not any(r["fault"] for r in window(rows, 0.1, 1.0) + window(rows, 1.6, 2.0))
+
+
+def test_attack_free_soak_has_no_false_detection(keyset):
+    from khe_stage.daemon import simulate
+
+    cfg = config.load(write_config.__globals__["CONFIG"] / "sim-dob-pid.yaml")
+    cfg["reference"]["duration_s"] = 30.0
+    out = simulate.simulate(cfg, encrypted=True, keyset=keyset)  # raises on any ⊥
+    assert len(out["y_m"]) == 3000
