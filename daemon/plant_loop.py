@@ -358,7 +358,7 @@ class PlantLoop:
                 if self.cyclelog is not None:
                     self.cyclelog.append(row)
                 if self.metrics is not None:
-                    self.metrics.cycle(row)
+                    self.metrics.cycle_done(row, self.deadline_misses)
                 if self.notifier is not None:
                     self.notifier.cycle_done(k)
                 end = self.clock()

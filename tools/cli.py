@@ -47,6 +47,13 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.set_defaults(func=_encrypt_phi)
 
+    p = sub.add_parser("zero-output", help="write 0 A through the configured driver and exit (systemd ExecStopPost)")
+    p.add_argument("--config", required=True)
+    p.set_defaults(func=lambda a: __import__("khe_stage.tools.daemon_cmd", fromlist=["zero_output"]).zero_output(a))
+
+    p = sub.add_parser("config-reference", help="print every config key with its unit and default (Markdown)")
+    p.set_defaults(func=lambda a: print(__import__("khe_stage.daemon.config", fromlist=["describe"]).describe()) or 0)
+
     p = sub.add_parser("bench", help="time Enc / Eval / Dec+ for the paper's Φ (textbook vs optimized)")
     p.add_argument("--bits", default="120", help="a key length or a range start:stop:step (e.g. 40:200:20)")
     p.add_argument("--trials", type=int, default=1000)

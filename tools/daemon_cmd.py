@@ -11,6 +11,23 @@ from ..daemon.sdnotify import Notifier
 log = logging.getLogger("khe_stage.daemon")
 
 
+def zero_output(args) -> int:
+    """`khe-stage zero-output`: open the configured driver (which writes 0 A) and close it.
+
+    Run by systemd's ExecStopPost after the daemon stops for any reason, a crash or a watchdog
+    kill included: a killed process cannot zero the DA itself, and the board holds its output."""
+    from .. import drivers
+
+    cfg = config.load(args.config)
+    if cfg["driver"]["name"] == "sim":
+        return 0  # nothing outlives a simulated stage
+    drv = drivers.create(cfg["driver"])
+    drv.open()
+    drv.close()
+    log.info("output set to 0 A on %s", cfg["driver"]["name"])
+    return 0
+
+
 def add_arguments(p) -> None:
     p.add_argument("--config", required=True)
     p.add_argument("--duration", type=float, help="seconds to run (default: reference.duration_s; 0 = until stopped)")
@@ -22,9 +39,10 @@ def main(args) -> int:
     notifier = Notifier()
     metrics = None
     if cfg["metrics"]["enabled"]:
+        from ..daemon.keyfiles import load_public_key
         from ..daemon.metrics import DaemonMetrics
 
-        metrics = DaemonMetrics.serve(cfg)
+        metrics = DaemonMetrics.serve(cfg, key_bits=load_public_key(cfg["keys"]["public"]).bits)
     loop, cyclelog = make_plant_loop(cfg, cfg["daemon"]["log_csv"], metrics=metrics, notifier=notifier)
     duration = cfg["reference"]["duration_s"] if args.duration is None else args.duration
     if duration == 0:

@@ -140,7 +140,12 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
             from .attack import schedule_attack
 
             schedule_attack(out / "attack.sock", attack, cfg["controller"]["Ts"])
-        loop, cyclelog = make_plant_loop(cfg, out / "log.csv")
+        metrics = None
+        if cfg["metrics"]["enabled"]:
+            from ..daemon.metrics import DaemonMetrics
+
+            metrics = DaemonMetrics.serve(cfg, key_bits=keyfiles.load_public_key(cfg["keys"]["public"]).bits)
+        loop, cyclelog = make_plant_loop(cfg, out / "log.csv", metrics=metrics)
         with loop.driver:
             summary = loop.run(duration)
     finally:

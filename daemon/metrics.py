@@ -1,0 +1,121 @@
+"""Prometheus metrics of both processes, following Prometheus conventions.
+
+Base units in the names (`_seconds`, `_amperes`, `_meters`), counters ending in `_total`,
+histogram buckets from 50 µs to 50 ms for a 10 ms loop.  Each process has its own registry and
+serves it with prometheus_client's HTTP server on its own thread; the loop only updates values
+(a lock and an add per metric, a few microseconds a cycle, measured by `khe-stage bench-metrics`).
+
+Daemon (port metrics.daemon_port):
+    khe_stage_cycle_seconds                       histogram  busy time of a cycle
+    khe_stage_phase_seconds{phase}                histogram  enc, round_trip (send → u row), dec, pre
+    khe_stage_sensor_to_actuator_seconds          histogram  encoder read → DA write
+    khe_stage_cycles_total                        counter
+    khe_stage_deadline_misses_total               counter    late replies and overruns
+    khe_stage_overruns_total                      counter    cycles that ended after the next deadline
+    khe_stage_zeroed_cycles_total{reason}         counter    bottom, timeout, lost, bounds, driver, ...
+    khe_stage_detections_total{where,component}   counter    ⊥ per component "i.j.θ", where eval|dec|consistency
+    khe_stage_reference_meters, _position_meters, _tracking_error_meters, _current_amperes,
+    khe_stage_disturbance_estimate_amperes         gauges     the live r, y, e, u, d̂
+    khe_stage_key_bits                             gauge
+    khe_stage_build_info{version,controller}       info
+
+Controller (port metrics.controller_port):
+    khe_stage_controller_requests_total, khe_stage_controller_eval_seconds (histogram),
+    khe_stage_controller_bad_requests_total{code}, khe_stage_controller_eval_bottoms_total{component}
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, start_http_server
+
+log = logging.getLogger("khe_stage.metrics")
+
+BUCKETS_S = (5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 3e-3, 5e-3, 7.5e-3, 1e-2, 1.5e-2, 2e-2, 5e-2)
+VERSION = "0.1.0"
+
+
+class DaemonMetrics:
+    def __init__(self, registry: CollectorRegistry | None = None, key_bits: int = 0, controller: str = ""):
+        r = self.registry = registry or CollectorRegistry()
+        self.cycle = Histogram("khe_stage_cycle_seconds", "Busy time of one control cycle", buckets=BUCKETS_S, registry=r)
+        self.phase = Histogram("khe_stage_phase_seconds", "Time of one phase of the cycle", ["phase"], buckets=BUCKETS_S, registry=r)
+        self.latency = Histogram("khe_stage_sensor_to_actuator_seconds", "From reading the encoder to writing the DA",
+                                 buckets=BUCKETS_S, registry=r)
+        self.cycles = Counter("khe_stage_cycles", "Control cycles run", registry=r)
+        self.misses = Counter("khe_stage_deadline_misses", "Late replies and overruns", registry=r)
+        self.overruns = Counter("khe_stage_overruns", "Cycles that ended after the next deadline", registry=r)
+        self.zeroed = Counter("khe_stage_zeroed_cycles", "Cycles whose output was forced to 0 A", ["reason"], registry=r)
+        self.detections = Counter("khe_stage_detections", "Error symbols (⊥) per component", ["where", "component"], registry=r)
+        self.r = Gauge("khe_stage_reference_meters", "Reference position r", registry=r)
+        self.y = Gauge("khe_stage_position_meters", "Measured position y", registry=r)
+        self.e = Gauge("khe_stage_tracking_error_meters", "Tracking error r − y", registry=r)
+        self.u = Gauge("khe_stage_current_amperes", "Current written to the amplifier", registry=r)
+        self.dhat = Gauge("khe_stage_disturbance_estimate_amperes", "DOB's disturbance estimate d̂", registry=r)
+        Gauge("khe_stage_key_bits", "Key length ℓ (bits of p)", registry=r).set(key_bits)
+        Info("khe_stage_build", "khe-stage version and controller", registry=r).info({"version": VERSION, "controller": controller})
+        # Pre-create the label sets the dashboard shows, so that they exist (at 0) from the start.
+        for reason in ("bottom", "timeout", "lost", "bounds", "driver", "consistency", "latched", "refused"):
+            self.zeroed.labels(reason)
+        for phase in ("enc", "round_trip", "dec", "pre"):
+            self.phase.labels(phase)
+        self._misses_seen = 0
+
+    @classmethod
+    def serve(cls, cfg: dict, key_bits: int = 0, controller: str = "") -> "DaemonMetrics":
+        m = cls(key_bits=key_bits, controller=controller or cfg["controller"]["kind"])
+        start_http_server(cfg["metrics"]["daemon_port"], cfg["metrics"]["address"], registry=m.registry)
+        log.info("daemon metrics on http://%s:%d/metrics", cfg["metrics"]["address"], cfg["metrics"]["daemon_port"])
+        return m
+
+    def cycle_done(self, row: dict, deadline_misses: int) -> None:
+        """Called once per cycle from the loop with its log record."""
+        self.cycles.inc()
+        self.cycle.observe(row["cycle_ms"] / 1e3)
+        self.latency.observe(row["latency_ms"] / 1e3)
+        for key, phase in (("enc_ms", "enc"), ("wait_u_ms", "round_trip"), ("dec_ms", "dec"), ("pre_ms", "pre")):
+            v = row.get(key)
+            if v is not None:
+                self.phase.labels(phase).observe(v / 1e3)
+        if deadline_misses > self._misses_seen:
+            self.misses.inc(deadline_misses - self._misses_seen)
+            self._misses_seen = deadline_misses
+        if row["zeroed"]:
+            self.zeroed.labels((row["fault"] or "unknown").split(":")[0]).inc()
+        for item in row["bottoms"].split():
+            comp, _, where = item.partition("@")
+            self.detections.labels(where, comp).inc()
+        for gauge, key in ((self.r, "r_m"), (self.y, "y_m"), (self.e, "e_m"), (self.u, "u_a"), (self.dhat, "dhat_a")):
+            v = row.get(key)
+            if v is not None and not math.isnan(v):
+                gauge.set(v)
+
+    def overrun(self, skipped: int) -> None:
+        self.overruns.inc()
+
+
+class ControllerMetrics:
+    def __init__(self, registry: CollectorRegistry | None = None):
+        r = self.registry = registry or CollectorRegistry()
+        self.requests = Counter("khe_stage_controller_requests", "EVAL requests served", registry=r)
+        self.eval_time = Histogram("khe_stage_controller_eval_seconds", "Time to answer one EVAL", buckets=BUCKETS_S, registry=r)
+        self.bad = Counter("khe_stage_controller_bad_requests", "Requests refused", ["code"], registry=r)
+        self.bottoms = Counter("khe_stage_controller_eval_bottoms", "Products for which Eval returned ⊥", ["component"], registry=r)
+        Info("khe_stage_controller_build", "khe-stage version", registry=r).info({"version": VERSION})
+
+    @classmethod
+    def serve(cls, cfg: dict) -> "ControllerMetrics":
+        m = cls()
+        start_http_server(cfg["metrics"]["controller_port"], cfg["metrics"]["address"], registry=m.registry)
+        log.info("controller metrics on http://%s:%d/metrics", cfg["metrics"]["address"], cfg["metrics"]["controller_port"])
+        return m
+
+    def request_done(self, seconds: float, bottoms) -> None:
+        self.requests.inc()
+        self.eval_time.observe(seconds)
+        for i, j, t in bottoms:
+            self.bottoms.labels(f"{i}.{j}.{t}").inc()
+
+    def bad_request(self, code: int) -> None:
+        self.bad.labels(str(code)).inc()

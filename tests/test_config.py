@@ -1,0 +1,67 @@
+"""One schema for every config file: clear refusals that name the file, the key and the expectation."""
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from khe_stage.daemon import config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "config").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_config_is_valid(path):
+    cfg = config.load(path)
+    assert cfg["_source"] == str(path)
+
+
+def write(tmp_path, text):
+    p = tmp_path / "bad.yaml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize(
+    "text,pattern",
+    [
+        ("daemon:\n  period: 0.01\n", r"bad\.yaml: daemon\.period: unknown key \(expected one of: reply_deadline_s"),
+        ("controller:\n  Ts: fast\n", r"controller\.Ts: expected a number, got 'fast'"),
+        ("controller:\n  Ts: 5\n", r"controller\.Ts: must be ≤ 1\.0 s, got 5\.0"),
+        ("controller:\n  kind: lqr\n", r"controller\.kind: expected one of: dob_pid, pid, got 'lqr'"),
+        ("attack:\n  lam: 2\n", r"attack\.component: is required"),
+        ("driver:\n  sim:\n    counts_per_rev: 1.5\n", r"driver\.sim\.counts_per_rev: expected an integer"),
+        ("crypto:\n  xi_bounds: [1, 2]\n", r"crypto\.xi_bounds: expected 7 bounds for controller\.kind dob_pid, got 2"),
+        ("transport:\n  address: localhost:99\n", r"transport\.address: expected unix:PATH or tcp:HOST:PORT"),
+        ("daemon:\n  reply_deadline_s: 0.02\n", r"daemon\.reply_deadline_s: must be shorter than the period"),
+        ("- just\n- a list\n", r"<top level>: expected a mapping, got list"),
+        ("controller: {gains: {Kp: true}}\n", r"controller\.gains\.Kp: expected a number, got bool"),
+        ("plant:\n  Ap: [[1, 0], [0]]\n  Bp: [0, 1]\n", r"plant\.Ap: expected rows of numbers, all of the same length"),
+        ("daemon: {realtime: {priority: 120}}\n", r"daemon\.realtime\.priority: must be ≤ 99"),
+        ("metrics: [1\n", r"not valid YAML"),
+    ],
+)
+def test_bad_configs_are_refused_with_the_key_path(tmp_path, text, pattern):
+    with pytest.raises(config.ConfigError, match=pattern):
+        config.load(write(tmp_path, text))
+
+
+def test_cli_prints_one_clear_line_and_exits_2(tmp_path):
+    p = write(tmp_path, "controller:\n  Ts: -1\n")
+    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "analyze", "--config", str(p)], capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert re.search(r"bad\.yaml: controller\.Ts: must be ≥ 0\.0001 s, got -1\.0", r.stderr)
+
+
+def test_relative_paths_resolve_against_the_config_file(tmp_path):
+    p = write(tmp_path, "keys:\n  public: k/pk.json\n")
+    assert config.load(p)["keys"]["public"] == str(tmp_path / "k/pk.json")
+
+
+def test_readme_documents_every_key():
+    readme = (REPO / "README.md").read_text()
+    keys = re.findall(r"^\| `([^`]+)` \|", config.describe(), re.M)
+    assert len(keys) > 60
+    missing = [k for k in keys if f"`{k}`" not in readme]
+    assert not missing, f"README lacks {missing[:5]} (regenerate with `khe-stage config-reference`)"
