@@ -24,6 +24,9 @@ transport:
 daemon:
   reply_deadline_s: 0.006
   on_fault: resume
+  realtime: {cpus: [0]}            # a 2-core laptop or CI machine: the loop on CPU 0 ...
+controller_process:
+  realtime: {cpus: [1]}            # ... and the controller on CPU 1 (a refused setting only warns)
 reference:
   profile: paper
   duration_s: 10.0

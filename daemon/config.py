@@ -77,6 +77,19 @@ def _stage_section() -> Section:
     )
 
 
+def _realtime_section(gc_when: str) -> Section:
+    """Scheduling settings of one process (`realtime.apply`)."""
+    return Section(
+        {
+            "required": Key("bool", "stop if a realtime setting is refused (else warn)", False),
+            "priority": Key("int", "SCHED_FIFO priority, 0 = leave the scheduler alone", 0, min=0, max=99),
+            "cpus": Key("floats", "CPU affinity (list of CPU numbers), empty = all", []),
+            "mlockall": Key("bool", "lock the process's memory", False),
+            "gc_freeze": Key("bool", f"freeze the garbage collector {gc_when}", True),
+        }
+    )
+
+
 SCHEMA = Section(
     {
         "controller": Section(
@@ -142,29 +155,13 @@ SCHEMA = Section(
                 "reconnect_max_s": Key("float", "largest reconnect back-off", 1.0, "s", min=0.001),
                 "consistency_check": Key("bool", "plant-side check Dec(Ψ̄) = Φ̄·ξ̄ (catches substitution and replay)", False),
                 "log_csv": Key("path", "per-cycle log file", None, nullable=True),
-                "realtime": Section(
-                    {
-                        "required": Key("bool", "stop if a realtime setting is refused (else warn)", False),
-                        "priority": Key("int", "SCHED_FIFO priority, 0 = leave the scheduler alone", 0, min=0, max=99),
-                        "cpus": Key("floats", "CPU affinity (list of CPU numbers), empty = all", []),
-                        "mlockall": Key("bool", "lock the process's memory", False),
-                        "gc_freeze": Key("bool", "freeze the garbage collector while the loop runs", True),
-                    }
-                ),
+                "realtime": _realtime_section("while the loop runs"),
             },
             "the plant-side loop",
         ),
         "controller_process": Section(
             {
-                "realtime": Section(
-                    {
-                        "required": Key("bool", "stop if a realtime setting is refused (else warn)", False),
-                        "priority": Key("int", "SCHED_FIFO priority, 0 = leave the scheduler alone", 0, min=0, max=99),
-                        "cpus": Key("floats", "CPU affinity (list of CPU numbers), empty = all", []),
-                        "mlockall": Key("bool", "lock the process's memory", False),
-                        "gc_freeze": Key("bool", "freeze the garbage collector while serving", True),
-                    }
-                ),
+                "realtime": _realtime_section("while serving"),
             },
             "the controller process's own settings",
         ),

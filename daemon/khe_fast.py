@@ -118,6 +118,11 @@ class FastKHE:
         except (TypeError, ValueError):
             return False
 
+    def _well_formed_subset(self, cts: Sequence):
+        """(all-⊥ result list, indices of well-formed ciphertexts, their x0s and x1s as mpz)."""
+        idx = [i for i, c in enumerate(cts) if self.well_formed(c)]
+        return [BOTTOM] * len(cts), idx, [mpz(cts[i][0]) for i in idx], [mpz(cts[i][1]) for i in idx]
+
     # ---- randomizers (offline) ------------------------------------------------------------
     def randomizers(self, n: int) -> list[Randomizer]:
         """n fresh randomizers; 6 exponentiations each, meant for idle time."""
@@ -148,12 +153,9 @@ class FastKHE:
             raise PermissionError("this key holder has no homomorphic-operation key")
         p = self.p
         kt00, kt01, kt10, kt11 = self._kt
-        out: list = [BOTTOM] * len(cts)
-        idx = [i for i, c in enumerate(cts) if self.well_formed(c)]
+        out, idx, x0s, x1s = self._well_formed_subset(cts)
         if not idx:
             return out
-        x0s = [mpz(cts[i][0]) for i in idx]
-        x1s = [mpz(cts[i][1]) for i in idx]
         a00 = gmpy2.powmod_base_list(x0s, kt00, p)
         a01 = gmpy2.powmod_base_list(x1s, kt01, p)
         a10 = gmpy2.powmod_base_list(x0s, kt10, p)
@@ -209,12 +211,9 @@ class FastKHE:
             raise PermissionError("this key holder has no decryption key")
         p, q = self.p, self.q
         kt00, kt01, kt10, kt11 = self._kt
-        out: list = [BOTTOM] * len(cts)
-        idx = [i for i, c in enumerate(cts) if self.well_formed(c)]
+        out, idx, x0s, x1s = self._well_formed_subset(cts)
         if not idx:
             return out
-        x0s = [mpz(cts[i][0]) for i in idx]
-        x1s = [mpz(cts[i][1]) for i in idx]
         ph0 = gmpy2.powmod_base_list(x0s, self._k_hat[0], p)
         ph1 = gmpy2.powmod_base_list(x1s, self._k_hat[1], p)
         good = []

@@ -20,6 +20,9 @@ def write_config(tmp: Path, base: str = "sim-dob-pid.yaml", keyset=None, **secti
     doc["keys"] = {"public": str(tmp / "keys/pk.json"), "decryption": str(tmp / "keys/skd.json"),
                    "homomorphic": str(tmp / "keys/skh.json"), "enc_phi": str(tmp / "keys/phi.enc.json"), "bits": 120}
     doc["transport"] = {"address": f"unix:{tmp / 'ctl.sock'}"}
+    # No CPU pinning in tests: the test process also runs proxies and helpers beside the loop.
+    doc["daemon"]["realtime"] = {}
+    doc["controller_process"] = {"realtime": {}}
     for name, values in sections.items():
         doc[name] = {**(doc.get(name) or {}), **values} if isinstance(values, dict) else values
     path = tmp / "config.yaml"

@@ -29,7 +29,7 @@ def write(tmp_path, text):
         ("daemon:\n  period: 0.01\n", r"bad\.yaml: daemon\.period: unknown key \(expected one of: reply_deadline_s"),
         ("controller:\n  Ts: fast\n", r"controller\.Ts: expected a number, got 'fast'"),
         ("controller:\n  Ts: 5\n", r"controller\.Ts: must be ≤ 1\.0 s, got 5\.0"),
-        ("controller:\n  kind: lqr\n", r"controller\.kind: expected one of: dob_pid, pid, got 'lqr'"),
+        ("controller:\n  kind: lqr\n", r"controller\.kind: expected one of dob_pid, pid, got 'lqr'"),
         ("attack:\n  lam: 2\n", r"attack\.component: is required"),
         ("driver:\n  sim:\n    counts_per_rev: 1.5\n", r"driver\.sim\.counts_per_rev: expected an integer"),
         ("crypto:\n  xi_bounds: [1, 2]\n", r"crypto\.xi_bounds: expected 7 bounds for controller\.kind dob_pid, got 2"),

@@ -1,5 +1,6 @@
 """systemd units verified by systemd itself, and the notify protocol checked on a real socket."""
 import os
+import re
 import shutil
 import signal
 import socket
@@ -49,7 +50,8 @@ def test_units_carry_the_realtime_and_watchdog_settings():
                        "LimitMEMLOCK=infinity", "CPUAffinity=", "NoNewPrivileges=yes"):
             assert needle in text, f"{unit.name} lacks {needle}"
     daemon = (REPO / "systemd/khe-stage-daemon.service").read_text()
-    assert "ExecStopPost=" in daemon and "zero-output" in daemon and "AF_CAN" in daemon and "PrivateDevices" not in daemon
+    assert "ExecStopPost=" in daemon and "zero-output" in daemon and "AF_CAN" in daemon
+    assert not re.search(r"^PrivateDevices=", daemon, re.M)  # the boards' device nodes stay visible
 
 
 def listen(tmp_path):

@@ -69,6 +69,7 @@ def main(argv=None) -> int:
         ("attack", "attack", "EXPERIMENT ONLY: falsify an Enc(Φ̄) component through the controller's attack interface"),
         ("mitm", "mitm", "EXPERIMENT ONLY: man-in-the-middle proxy between daemon and controller"),
         ("experiment", "experiment", "the paper's experiments on the simulated stage, with figures and report.md"),
+        ("bench-metrics", "bench_metrics", "cost of the metric updates on the loop's thread, with and without a scraper"),
     ):
         p = sub.add_parser(name, help=helptext)
         mod = __import__(f"khe_stage.tools.{module}", fromlist=["add_arguments", "main"])
