@@ -211,6 +211,9 @@ class PlantLoop:
         r = self.reference(t_s)
         try:
             y = self.driver.read_position_m()
+            reported = self.driver.faults()  # e.g. a drive's fault state, an end stop
+            if reported:
+                fault = "driver:" + "; ".join(reported)
         except Exception as exc:
             y = math.nan
             fault = f"driver:{exc}"
@@ -253,6 +256,8 @@ class PlantLoop:
             row["enc_y1"], row["enc_y2"] = int(main.enc_xi[0][0].eps), int(main.enc_xi[0][1].eps)
         if acted["t"] is None:
             self._write(0.0, acted)  # never actuated: a fault before the u row → 0 A
+        if acted.get("error"):
+            fault = fault or f"driver:{acted['error']}"
         row["latency_ms"] = 1e3 * (acted["t"] - t0)
         # ---- after actuation: the state rows, then the next cycle's known columns ----------------
         if fault is None:
@@ -294,9 +299,10 @@ class PlantLoop:
         try:
             self.driver.write_current_a(amperes)
             acted["u"] = amperes
-        except Exception:  # the driver base class has already tried to write 0 A
-            log.exception("driver write failed")
+        except Exception as exc:  # the driver base class has already tried to write 0 A
+            log.error("driver write failed: %s", exc)
             acted["u"] = 0.0
+            acted["error"] = str(exc)
         if acted["t"] is None:
             acted["t"] = self.clock()
 

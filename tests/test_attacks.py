@@ -147,13 +147,15 @@ def test_dropped_replies_give_zero_current(tmp_path, keyset):
 def test_replay_and_substitution_pass_khe_but_not_the_consistency_check(tmp_path, keyset):
     # Without the check: a replayed reply and a substituted Φ component go unnoticed by KHE.
     ref = {"profile": "steps", "steps": [[0.0, 0.0], [0.5, 0.03]]}
-    replay = [{"kind": "replay", "source_cycle": 60, "t0_s": 1.0, "t1_s": 1.05}]
+    replay = [{"kind": "replay", "source_cycle": 60, "t0_s": 1.0, "t1_s": 1.05},
+              # a fresh, validly tagged Enc(ȳ²) of another position, made with the public key alone
+              {"kind": "xi_replace", "component": [7, 2], "value": 0.5, "gamma_xi": 1e16, "t0_s": 0.7, "t1_s": 0.75}]
     substitute = {"cmd": "substitute", "component": [6, 7, 2], "value": -30.0, "gamma_phi": 1e15, "t0_s": 1.5, "t1_s": 1.55, "Ts": 0.01}
     plain_dir = tmp_path / "plain"
     plain_dir.mkdir()
     cfg = write_config(plain_dir, keyset=keyset, reference=ref)
     summary, rows, proxy = run(cfg, plain_dir, 2.0, substitute, replay)
-    assert any(kind == "replay" for _, kind in proxy.applied)
+    assert {"replay", "xi_replace"} <= {kind for _, kind in proxy.applied}
     assert summary["detections"] == []  # KHE alone sees nothing
     checked_dir = tmp_path / "checked"
     checked_dir.mkdir()
@@ -163,9 +165,10 @@ def test_replay_and_substitution_pass_khe_but_not_the_consistency_check(tmp_path
         answered = [r for r in rs if not r["fault"].startswith(("timeout", "lost"))]  # a timeout is 0 A anyway
         return rs and all(float(r["u_a"]) == 0.0 for r in rs) and answered and all(test(r) for r in answered)
 
+    assert caught(window(rows, 0.7, 0.75), lambda r: r["fault"] == "consistency" and ".7.2@consistency" in r["bottoms"])
     assert caught(window(rows, 1.0, 1.05), lambda r: r["fault"] == "consistency")
     assert caught(window(rows, 1.5, 1.55), lambda r: "6.7.2@consistency" in r["bottoms"])
-    assert not any(r["fault"] == "consistency" or r["bottoms"] for r in window(rows, 0.1, 1.0) + window(rows, 1.6, 2.0))
+    assert not any(r["fault"] == "consistency" or r["bottoms"] for r in window(rows, 0.1, 0.7) + window(rows, 0.8, 1.0) + window(rows, 1.6, 2.0))
 
 
 def test_attack_free_soak_has_no_false_detection(keyset):

@@ -182,3 +182,43 @@ def test_garbage_oversized_truncated_and_out_of_sequence_frames(tmp_path, keyset
         assert ctl.proc.poll() is None  # still running after all of it
     finally:
         assert ctl.stop() == 0
+
+
+def test_driver_errors_give_zero_current_and_are_recorded(tmp_path, keyset):
+    from khe_stage.drivers import DriverError
+    from khe_stage.drivers.sim import SimDriver
+
+    class FlakyDriver(SimDriver):
+        """Fails its reads for 20 cycles, then its writes of non-zero current for 20 more."""
+
+        reads = 0
+
+        def read_position_m(self):
+            FlakyDriver.reads += 1
+            if 60 <= FlakyDriver.reads < 80:
+                raise DriverError("encoder board not answering")
+            return super().read_position_m()
+
+        def _write_current_hw(self, amperes):
+            if 100 <= FlakyDriver.reads < 120 and amperes != 0.0:
+                raise DriverError("DA write failed")
+            super()._write_current_hw(amperes)
+
+    cfg_path = write_config(tmp_path, keyset=keyset, reference={"profile": "steps", "steps": [[0.0, 0.02]]})
+    cfg = config.load(cfg_path)
+    ctl = start_controller(tmp_path, cfg_path)
+    try:
+        loop, log = make_plant_loop(cfg, tmp_path / "log.csv", driver=FlakyDriver.from_config(cfg["driver"]))
+        try:
+            with loop.driver:
+                loop.run(1.6)
+        finally:
+            log.close()
+    finally:
+        ctl.stop()
+    rows = rows_of(tmp_path / "log.csv")
+    bad = [r for r in rows if r["fault"].startswith("driver")]
+    assert any("encoder board" in r["fault"] for r in bad) and any("DA write failed" in r["fault"] for r in bad)
+    assert all(float(r["u_a"]) == 0.0 for r in bad)
+    assert loop.driver.last_current_a == 0.0  # the base class wrote 0 A after each failed write
+    assert sum(1 for r in rows[-30:] if not r["fault"]) >= 15  # and the loop carried on
