@@ -373,7 +373,7 @@ def load(path) -> dict:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from None
-    cfg = validate(data, str(path), path.parent)
+    cfg = validate(data, str(path), path.parent.resolve())  # absolute: a config written elsewhere still points here
     cfg["_source"] = str(path)
     return cfg
 

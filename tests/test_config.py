@@ -56,7 +56,7 @@ def test_cli_prints_one_clear_line_and_exits_2(tmp_path):
 
 def test_relative_paths_resolve_against_the_config_file(tmp_path):
     p = write(tmp_path, "keys:\n  public: k/pk.json\n")
-    assert config.load(p)["keys"]["public"] == str(tmp_path / "k/pk.json")
+    assert config.load(p)["keys"]["public"] == str(tmp_path.resolve() / "k/pk.json")
 
 
 def test_readme_documents_every_key():
@@ -65,3 +65,13 @@ def test_readme_documents_every_key():
     assert len(keys) > 60
     missing = [k for k in keys if f"`{k}`" not in readme]
     assert not missing, f"README lacks {missing[:5]} (regenerate with `khe-stage config-reference`)"
+
+
+def test_relative_config_path_gives_absolute_key_paths(tmp_path, monkeypatch):
+    # `khe-stage run --config config/x.yaml` writes the controller a config in another folder:
+    # the key paths in it must still point at the same files.
+    (tmp_path / "config").mkdir()
+    (tmp_path / "config" / "x.yaml").write_text("keys:\n  public: ../run/keys/pk.json\n")
+    monkeypatch.chdir(tmp_path)
+    public = config.load("config/x.yaml")["keys"]["public"]
+    assert Path(public).is_absolute() and Path(public).resolve() == (tmp_path / "run/keys/pk.json").resolve()
