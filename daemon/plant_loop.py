@@ -349,10 +349,10 @@ class PlantLoop:
             if self.client.connected:
                 self._pre_phase(0, self.clock(), seq=seq)
                 self.crypto.refill()
+        realtime.freeze_gc(rt["gc_freeze"])  # its full collection must not eat into cycle 0
         t_start = self.t_start = self.clock() + self.Ts
         self.pre = self._pre_phase(0, t_start - self.Ts)
         self.crypto.refill()
-        realtime.freeze_gc(rt["gc_freeze"])
         if self.notifier:
             self.notifier.ready(f"running {n_cycles} cycles")
         k = 0
