@@ -68,6 +68,7 @@ def test_latch_policy_stays_at_zero_after_the_attack(tmp_path, keyset):
     cfg = write_config(tmp_path, keyset=keyset, reference=HOLD, daemon={"on_fault": "latch"})
     attack = {"cmd": "schedule", "component": [6, 1, 2], "lam": 12, "t0_s": 1.0, "t1_s": 1.2, "Ts": 0.01}
     summary, rows, _ = run(cfg, tmp_path, 2.0, attack)
+    assert any(not r["fault"] and float(r["u_a"]) != 0.0 for r in window(rows, 0.5, 1.0))  # it was running
     after = window(rows, 1.2, 2.0)
     assert after and all(float(r["u_a"]) == 0.0 and r["fault"] for r in after)  # never re-enabled by itself
     assert sum(1 for r in after if r["fault"] == "latched") >= 0.5 * len(after)
