@@ -25,7 +25,7 @@ from typing import Sequence
 
 from . import encoder, khe_textbook
 from .errors import UserError
-from .khe_fast import FastKHE, Prepared, Verified
+from .khe_fast import FastKHE, Prepared
 from .khe_types import BOTTOM, Ciphertext, DecryptionKey, HomomorphicKey, PublicKey
 
 THETAS = (1, 2)
@@ -295,7 +295,7 @@ class PlantCrypto:
         """Dec+ of {i: [(ct1, ct2) or ⊥ each, over the columns ``cols`` (default all)]}:
         one batched Dec for all given rows.  Partial sums over column subsets add exactly
         (`DecPlusResult.acc`)."""
-        flat, where_of = [], []
+        flat = []
         order = list(rows)
         for i in order:
             for pair in rows[i]:

@@ -1,7 +1,6 @@
 """Test helpers: configs in a temporary folder, key sets, the controller as a real process."""
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 import yaml

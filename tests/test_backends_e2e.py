@@ -1,12 +1,7 @@
 """The same loop, unchanged, on the PEX back end (stub library) and the CAN back end (virtual bus)."""
-import ctypes
-
-import pytest
-
 from helpers import rows_of, start_controller, write_config
 from khe_stage.daemon import config
 from khe_stage.daemon.plant_service import make_plant_loop
-from test_pex_driver import stub, stub_path  # noqa: F401  (fixtures)
 
 
 def run(cfg_path, tmp_path, seconds):

@@ -2,7 +2,6 @@
 import itertools
 import time
 
-import can
 import pytest
 
 from khe_stage.daemon import config

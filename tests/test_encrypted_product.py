@@ -7,7 +7,6 @@ from hypothesis import strategies as st
 from khe_stage.daemon import encrypted_product as ep
 from khe_stage.daemon import khe_textbook as T
 from khe_stage.daemon.design import PAPER_PHI
-from khe_stage.daemon.khe_types import BOTTOM
 
 GP, GX = 10**15, 10**16
 

@@ -50,7 +50,7 @@ def test_wrong_kind_wrong_set_and_garbage_are_refused(tmp_path, keyset, small_ke
     with pytest.raises(keyfiles.KeyFileError, match="key set"):
         keyfiles.load_decryption_key(other["skd"], pk)
     paths["skd"].write_text("{broken")
-    with pytest.raises(keyfiles.KeyFileError, match="not a readable key file") as err:
+    with pytest.raises(keyfiles.KeyFileError, match="not a readable key file"):
         keyfiles.load_decryption_key(paths["skd"])
     with pytest.raises(keyfiles.KeyFileError, match="no such key file"):
         keyfiles.load_public_key(tmp_path / "missing.json")

@@ -1,7 +1,6 @@
 """The daemon and the controller as real processes on a real socket, with the simulated stage."""
 import json
 import math
-import os
 import signal
 import socket
 import struct
@@ -9,8 +8,6 @@ import subprocess
 import sys
 import threading
 import time
-
-import pytest
 
 from helpers import rows_of, start_controller, write_config
 from khe_stage.daemon import config, protocol

@@ -1,43 +1,11 @@
 """The real ctypes back end, loaded against a stub library with the same C ABI."""
-import ctypes
 import os
-import shutil
-import subprocess
 
 import pytest
 
 from khe_stage.daemon import config
 from khe_stage.drivers import DriverError, create
 from khe_stage.drivers.pex import PexDriver
-
-HERE = os.path.dirname(__file__)
-
-
-@pytest.fixture(scope="session")
-def stub_path(tmp_path_factory):
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        pytest.fail("a C compiler is needed to build the PEX stub library")
-    out = tmp_path_factory.mktemp("pexstub") / "libpexstub.so"
-    subprocess.run([cc, "-shared", "-fPIC", "-O2", "-o", str(out), os.path.join(HERE, "pex_stub.c")], check=True)
-    return str(out)
-
-
-@pytest.fixture
-def stub(stub_path, tmp_path):
-    # A private copy per test, so the stub's static state starts fresh.
-    path = tmp_path / "libpexstub.so"
-    shutil.copy(stub_path, path)
-    lib = ctypes.CDLL(str(path))
-    lib.StubLastCode.restype = ctypes.c_ushort
-    for name in ("StubLastChannel", "StubLastRange", "StubLastCount"):
-        getattr(lib, name).restype = ctypes.c_ulong
-    lib.StubOutputs.restype = ctypes.c_long
-    lib.StubFailNext.argtypes = [ctypes.c_char_p, ctypes.c_uint]
-    lib.StubSetCounterRaw.argtypes = [ctypes.c_ulong]
-    lib.path = str(path)
-    return lib
-
 
 def section(stub, **kw):
     cfg = config.validate({"driver": {"name": "pex", "pex": {"da_library": stub.path, "counter_library": stub.path, **kw}}})

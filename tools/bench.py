@@ -30,7 +30,7 @@ from ..daemon import encrypted_product as ep
 from ..daemon import khe_textbook
 from ..daemon.design import PAPER_PHI
 from ..daemon.errors import UserError
-from ..daemon.khe_types import DecryptionKey, HomomorphicKey, PublicKey
+from ..daemon.khe_types import DecryptionKey, PublicKey
 
 GAMMA_PHI, GAMMA_XI = 10**15, 10**16
 PHASES = ("enc_ms", "eval_ms", "dec_ms", "total_ms")
