@@ -9,6 +9,8 @@ import sys
 import threading
 import time
 
+import pytest
+
 from helpers import rows_of, start_controller, write_config
 from khe_stage.daemon import config, protocol
 from khe_stage.daemon.encrypted_product import PlantCrypto
@@ -219,3 +221,25 @@ def test_driver_errors_give_zero_current_and_are_recorded(tmp_path, keyset):
     assert all(float(r["u_a"]) == 0.0 for r in bad)
     assert loop.driver.last_current_a == 0.0  # the base class wrote 0 A after each failed write
     assert sum(1 for r in rows[-30:] if not r["fault"]) >= 15  # and the loop carried on
+
+
+def test_a_failing_run_still_leaves_its_log_and_summary(tmp_path, monkeypatch):
+    from khe_stage.daemon import plant_loop
+    from khe_stage.tools import run_cmd
+
+    real_cycle = plant_loop.PlantLoop.cycle
+
+    def cycle_that_breaks(self, k, t_sched):
+        if k == 50:
+            raise RuntimeError("simulated bug in the loop")
+        return real_cycle(self, k, t_sched)
+
+    monkeypatch.setattr(plant_loop.PlantLoop, "cycle", cycle_that_breaks)
+    cfg = config.load(write_config(tmp_path))
+    with pytest.raises(RuntimeError, match="simulated bug"):
+        run_cmd.run(cfg, tmp_path / "out", duration=2.0)
+    rows = rows_of(tmp_path / "out" / "log.csv")
+    assert [int(r["k"]) for r in rows][-1] == 49 and len(rows) >= 45  # every cycle before the failure
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["failed"] and summary["cycles"] == len(rows)
+    assert summary["controller_exit_code"] == 0  # and the controller was stopped cleanly
