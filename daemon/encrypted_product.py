@@ -222,13 +222,14 @@ class ControllerEngine:
             for j in range(self.n):
                 for t in range(2):
                     if self._prepared[i][j][t] is None:
+                        vp = self.verified_phi(i, j, t)
+                        if vp is BOTTOM:
+                            continue  # a falsified component has nothing to prepare (and must not spin)
                         if budget is not None:
                             if budget <= 0:
                                 return False
                             budget -= 1
-                        vp = self.verified_phi(i, j, t)
-                        if vp is not BOTTOM:
-                            self._prepared[i][j][t] = self.khe.prepare(vp, self.khe.randomizers(1)[0])
+                        self._prepared[i][j][t] = self.khe.prepare(vp, self.khe.randomizers(1)[0])
         return True
 
     def verify_xi(self, enc_xi) -> list:

@@ -173,3 +173,18 @@ def test_enc_phi_file_round_trip_and_key_set_check(tmp_path, paper_setup, small_
     path.write_text("{not json")
     with pytest.raises(ValueError, match="cannot load"):
         ep.EncryptedMatrix.load(path, pk)
+
+
+def test_refill_finishes_while_a_component_is_falsified(paper_setup):
+    # The controller refills in idle time until refill() says it is done; a falsified component
+    # (nothing to prepare) must not keep it busy forever.
+    pk, skd, skh, enc_phi = paper_setup
+    engine = ep.ControllerEngine(pk, skh, ep.EncryptedMatrix([[list(p) for p in r] for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
+    assert engine.refill()
+    c = engine.phi[4][4][1]
+    engine.phi[4][4][1] = c._replace(eps=c.eps * 4 % pk.p)
+    engine.evaluate_row(4, engine.verify_xi(ep.PlantCrypto(pk, skd, GP, GX, 7).encrypt_xi([0.1] * 7)))
+    calls = 0
+    while not engine.refill(budget=4):
+        calls += 1
+        assert calls < 10
