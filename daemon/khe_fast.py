@@ -94,26 +94,24 @@ class FastKHE:
     def _gamma(self, x0, x1, eps, pi_hat) -> mpz:
         w8 = 8 * self.width
         packed = ((((x0 << w8) | x1) << w8 | eps) << w8) | pi_hat
-        digest = _sha256(GAMMA_DOMAIN + int(packed).to_bytes(4 * self.width, "big")).digest()
-        return mpz(int.from_bytes(digest, "big")) % self.q
+        digest = _sha256(GAMMA_DOMAIN + packed.to_bytes(4 * self.width, "big")).digest()
+        return mpz.from_bytes(digest, "big") % self.q
 
     def _f(self, z) -> bytes:
-        return _sha256(F_DOMAIN + int(z).to_bytes(self.width, "big")).digest()
+        return _sha256(F_DOMAIN + z.to_bytes(self.width, "big")).digest()
 
     # ---- shape checks ------------------------------------------------------------------------
-    def _in_group(self, x) -> bool:
-        return 1 <= x < self.p and gmpy2.legendre(x, self.p) == 1
-
     def well_formed(self, c) -> bool:
+        """Four elements of G (1 ≤ x < p, Legendre symbol 1) and a 32-byte η."""
         try:
             x0, x1, eps, pi_hat, eta = c
+            p = self.p
+            legendre = gmpy2.legendre
             return (
                 isinstance(eta, (bytes, bytearray))
                 and len(eta) == ETA_BYTES
-                and self._in_group(x0)
-                and self._in_group(x1)
-                and self._in_group(eps)
-                and self._in_group(pi_hat)
+                and 1 <= x0 < p and 1 <= x1 < p and 1 <= eps < p and 1 <= pi_hat < p
+                and legendre(x0, p) == 1 and legendre(x1, p) == 1 and legendre(eps, p) == 1 and legendre(pi_hat, p) == 1
             )
         except (TypeError, ValueError):
             return False

@@ -44,7 +44,11 @@ import socket
 import struct
 from dataclasses import dataclass
 
+from gmpy2 import mpz
+
 from .khe_types import BOTTOM, Ciphertext
+
+_from_bytes = mpz.from_bytes
 
 MAGIC = b"KS"
 VERSION = 1
@@ -126,7 +130,8 @@ def pack_ct(c, width: int) -> bytes:
 
 
 def unpack_ct(buf, off: int, width: int) -> Ciphertext:
-    vals = [int.from_bytes(buf[off + k * width : off + (k + 1) * width], "big") for k in range(4)]
+    # Parsed straight into gmpy2 numbers: both ends compute with them next.
+    vals = [_from_bytes(buf[off + k * width : off + (k + 1) * width], "big") for k in range(4)]
     return Ciphertext(*vals, bytes(buf[off + 4 * width : off + 4 * width + 32]))
 
 
