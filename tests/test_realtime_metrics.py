@@ -1,0 +1,53 @@
+"""Realtime settings refuse loudly or stop; metric names follow Prometheus conventions."""
+import logging
+import os
+
+import pytest
+from prometheus_client import generate_latest
+
+from khe_stage.daemon import realtime
+from khe_stage.daemon.metrics import ControllerMetrics, DaemonMetrics
+
+BASE = {"required": False, "priority": 0, "cpus": [], "mlockall": False, "gc_freeze": True}
+
+
+def test_a_refused_setting_warns_or_stops(caplog):
+    before = os.sched_getaffinity(0)
+    try:
+        with caplog.at_level(logging.WARNING):
+            refused = realtime.apply({**BASE, "cpus": [4095]})  # no such CPU
+        assert refused == ["CPU affinity [4095]"] and "refused" in caplog.text
+        with pytest.raises(realtime.RealtimeRefused, match="required is true"):
+            realtime.apply({**BASE, "cpus": [4095], "required": True})
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def test_accepted_affinity_takes_effect():
+    before = os.sched_getaffinity(0)
+    try:
+        cpu = min(before)
+        assert realtime.apply({**BASE, "cpus": [cpu]}) == []
+        assert os.sched_getaffinity(0) == {cpu}
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def test_metric_names_units_and_buckets():
+    m = DaemonMetrics(key_bits=120, controller="dob_pid")
+    row = {"cycle_ms": 5.0, "latency_ms": 0.8, "enc_ms": 0.1, "wait_u_ms": 0.5, "dec_ms": 0.5, "pre_ms": 4.0, "zeroed": True,
+           "fault": "bottom", "bottoms": "6.1.2@eval", "r_m": 0.05, "y_m": 0.04, "e_m": 0.01, "u_a": 0.0, "dhat_a": 0.02}
+    m.cycle_done(row, deadline_misses=2)
+    text = generate_latest(m.registry).decode()
+    for line in ("khe_stage_cycles_total 1.0", "khe_stage_deadline_misses_total 2.0", 'khe_stage_zeroed_cycles_total{reason="bottom"} 1.0',
+                 'khe_stage_detections_total{component="6.1.2",where="eval"} 1.0', "khe_stage_position_meters 0.04",
+                 "khe_stage_current_amperes 0.0", "khe_stage_key_bits 120.0", 'khe_stage_cycle_seconds_bucket{le="5e-05"} 0.0',
+                 'khe_stage_cycle_seconds_bucket{le="0.0075"} 1.0', 'khe_stage_phase_seconds_count{phase="round_trip"} 1.0'):
+        assert line in text, line
+    names = {l.split("{")[0].split(" ")[0] for l in text.splitlines() if l and not l.startswith("#")}
+    for n in names:  # counters end in _total, and every quantity carries its base unit
+        assert n.endswith(("_total", "_created", "_bucket", "_count", "_sum", "_seconds", "_meters", "_amperes", "_bits", "_info")), n
+    c = ControllerMetrics()
+    c.request_done(0.002, [(5, 5, 2)])
+    text = generate_latest(c.registry).decode()
+    assert "khe_stage_controller_requests_total 1.0" in text and 'khe_stage_controller_eval_bottoms_total{component="5.5.2"} 1.0' in text
