@@ -34,6 +34,7 @@ def add_arguments(p) -> None:
     p.add_argument("--pid-config", help="the conventional PID config (default: sim-pid.yaml beside --config)")
     p.add_argument("--out", required=True)
     p.add_argument("--only", help="comma-separated subset of runs (default: all six)")
+    p.add_argument("--duration", type=float, help="seconds per run (default: reference.duration_s, the paper's 10 s)")
 
 
 def _runs(dob_cfg: dict, pid_cfg: dict, config_dir: Path) -> list[tuple[str, dict, str | None]]:
@@ -161,6 +162,10 @@ def figures(out: Path, logs: dict) -> list[str]:
     return made
 
 
+def _num(v) -> str:
+    return "— (run shorter than 10 s)" if v is None else f"{v:.4g}"
+
+
 def _first_detection(summary: dict):
     dets = summary.get("detections", [])
     return (min(d["t"] for d in dets), sorted({tuple(d["component"]) + (d["where"],) for d in dets})) if dets else (None, [])
@@ -172,10 +177,16 @@ def report(out: Path, summaries: dict, logs: dict, made: list[str]) -> None:
              "| quantity | this run | paper |", "| --- | --- | --- |"]
     s = summaries
     if "tracking_dob_pid" in s:
-        lines.append(f"| ρ(e), encrypted DOB-PID (m) | {s['tracking_dob_pid']['rho']:.4g} | {PAPER['rho_dob_pid']:.4g} |")
+        lines.append(f"| ρ(e), encrypted DOB-PID (m) | {_num(s['tracking_dob_pid']['rho'])} | {PAPER['rho_dob_pid']:.4g} |")
     if "tracking_pid" in s:
-        lines.append(f"| ρ(e), encrypted PID (m) | {s['tracking_pid']['rho']:.4g} | {PAPER['rho_pid']:.4g} |")
-    if "tracking_dob_pid" in s and "tracking_pid" in s:
+        lines.append(f"| ρ(e), encrypted PID (m) | {_num(s['tracking_pid']['rho'])} | {PAPER['rho_pid']:.4g} |")
+    for name, label in (("tracking_dob_pid", "DOB-PID"), ("tracking_pid", "PID")):
+        if name in logs:
+            lg = logs[name]
+            q = [abs(a - b) for a, b in zip(lg["u_plain_a"], lg["u_check_a"]) if a == a and b == b]
+            if q:
+                lines.append(f"| max \|u − ǔ\| (quantization), encrypted {label} (A) | {max(q):.3g} | 10⁻¹⁵ range |")
+    if "tracking_dob_pid" in s and "tracking_pid" in s and s["tracking_dob_pid"]["rho"] and s["tracking_pid"]["rho"]:
         lines.append(f"| ratio DOB-PID / PID | {s['tracking_dob_pid']['rho'] / s['tracking_pid']['rho']:.3f} | "
                      f"{PAPER['rho_dob_pid'] / PAPER['rho_pid']:.3f} |")
     for case in ("case1", "case2"):
@@ -223,7 +234,7 @@ def main(args) -> int:
         print(f"[{n}/{len(plan)}] {name} ...", file=sys.stderr, flush=True)
         cfg = copy.deepcopy(cfg)
         cfg["transport"] = dict(cfg["transport"], address=f"unix:{(out / name / 'ctl.sock').resolve()}")
-        summaries[name] = run(cfg, out / name, attack=attack)
+        summaries[name] = run(cfg, out / name, duration=args.duration, attack=attack)
         logs[name] = _load_log(out / name / "log.csv")
         sm = summaries[name]
         print(f"      ρ = {sm['rho']}, zeroed {sm['zeroed_cycles']}, detections {len(sm['detections'])}", file=sys.stderr, flush=True)
