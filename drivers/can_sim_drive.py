@@ -27,7 +27,6 @@ class SimulatedDrive:
         self.nmt = "pre-operational"
         self.objects: dict = {}
         self.target_permille = 0
-        self._t = None
         self._stop = threading.Event()
         self.bus = can.Bus(interface=section["interface"], channel=section["channel"])
 
@@ -67,12 +66,6 @@ class SimulatedDrive:
         amperes = self.target_permille / 1000.0 * self.s["rated_current_amperes"] if on else 0.0
         self.stage.set_current(amperes)
 
-    def _advance(self) -> None:
-        now = self.clock()
-        if self._t is not None and now > self._t:
-            self.stage.advance(now - self._t)
-        self._t = now
-
     def _run(self) -> None:
         while True:
             msg = self.bus.recv(0.02)
@@ -80,7 +73,7 @@ class SimulatedDrive:
                 if self._stop.is_set():
                     return  # stop only once the bus is quiet, so a last command is not lost
                 continue
-            self._advance()
+            self.stage.advance_to(self.clock())
             cid = msg.arbitration_id
             if cid == 0x000 and len(msg.data) >= 2 and msg.data[1] in (0, self.node):
                 self.nmt = {0x01: "operational", 0x80: "pre-operational", 0x02: "stopped"}.get(msg.data[0], self.nmt)

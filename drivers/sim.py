@@ -26,7 +26,6 @@ class SimDriver(Driver):
         self.current_scale = CurrentScale(self.params.amperes_per_volt, self.params.da_range_volts, self.params.da_bits)
         self.encoder_scale = EncoderScale(self.params.counts_per_rev, self.params.lead_m)
         self._unwrap = Unwrap32()
-        self._t = None
         self.last_code = None
 
     @classmethod
@@ -34,13 +33,10 @@ class SimDriver(Driver):
         return cls(StageParams.from_config(cfg_driver["sim"]), clock=clock)
 
     def _sync(self) -> None:
-        now = self.clock()
-        if self._t is not None and now > self._t:
-            self.stage.advance(now - self._t)
-        self._t = now
+        self.stage.advance_to(self.clock())
 
     def _open_hw(self) -> None:
-        self._t = self.clock()
+        self._sync()
         self._unwrap.update(self.stage.counts() & 0xFFFFFFFF)  # start tracking the wrap from here
 
     def _close_hw(self) -> None:

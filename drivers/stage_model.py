@@ -77,6 +77,7 @@ class StageModel:
         self.current = 0.0
         self.at_end_stop = False
         self._rng = random.Random(params.seed)
+        self._t: float | None = None  # clock reading of the last `advance_to`
 
     # ---- the actuator and the sensor ----------------------------------------------------------
     def set_current(self, amperes: float) -> None:
@@ -101,6 +102,15 @@ class StageModel:
         h = seconds / n
         for _ in range(n):
             self._substep(h)
+
+    def advance_to(self, now_s: float) -> None:
+        """Run the stage on an external clock: advance by the time since the last call (the
+        first call only starts the clock).  Used by back ends whose stage runs in real time."""
+        if self._t is None:
+            self._t = now_s
+        elif now_s > self._t:  # a repeated or earlier reading moves nothing and is not counted twice
+            self.advance(now_s - self._t)
+            self._t = now_s
 
     def _substep(self, h: float) -> None:
         p = self.p

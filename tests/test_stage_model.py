@@ -123,3 +123,15 @@ def test_sim_driver_position_passes_through_a_wrapping_counter():
             xs.append(drv.read_position_m())
     assert xs[-1] > 2.5 and all(b >= a for a, b in zip(xs, xs[1:]))  # beyond 2^31 counts, no jump
     assert math.isclose(xs[-1], drv.stage.x, abs_tol=1e-9)
+
+
+def test_advance_to_runs_the_stage_on_an_external_clock():
+    st, ref = StageModel(frictionless()), StageModel(frictionless())
+    st.set_current(0.5)
+    ref.set_current(0.5)
+    st.advance_to(100.0)  # the first reading only starts the clock
+    assert st.x == 0.0
+    for now in (100.25, 100.5, 100.5, 100.4, 101.0):  # a repeated or earlier reading moves nothing
+        st.advance_to(now)
+    ref.advance(1.0)
+    assert st.x == pytest.approx(ref.x) and st.v == pytest.approx(ref.v)
