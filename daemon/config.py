@@ -86,6 +86,16 @@ def _realtime_section(gc_when: str) -> Section:
             "cpus": Key("floats", "CPU affinity (list of CPU numbers), empty = all", []),
             "mlockall": Key("bool", "lock the process's memory", False),
             "gc_freeze": Key("bool", f"freeze the garbage collector {gc_when}", True),
+            "wait": Key(
+                "str",
+                "how to wait for the socket: spin (poll, never sleep: the CPU stays out of idle states, "
+                "a VM's vCPU stays scheduled), block (sleep in the kernel), auto = spin when cpus is set",
+                "auto",
+                choices=("auto", "spin", "block"),
+            ),
+            "spin_before_deadline_s": Key(
+                "float", "daemon only, when spinning: sleep until this long before the next period, then spin", 0.0005, "s", min=0, max=0.1
+            ),
         }
     )
 

@@ -146,6 +146,9 @@ class ControllerServer:
             pass
 
     def _serve(self, conn: socket.socket) -> None:
+        from . import realtime
+
+        spin = realtime.spins(self.cfg["controller_process"]["realtime"])
         last_seq = -1
         hello = None
         while not self._stop:
@@ -155,7 +158,7 @@ class ControllerServer:
             while not r and not self.engine.refill(budget=REFILL_CHUNK):
                 r, _, _ = select.select([conn], [], [], 0.0)
             if not r:
-                r, _, _ = select.select([conn], [], [], 0.2)
+                r = _wait_readable(conn, 0.2, spin)
             if self.notifier:
                 self.notifier.watchdog()
             if not r:
@@ -234,3 +237,14 @@ class ControllerServer:
                     if c is BOTTOM:
                         forced[(i, q, t)] = eval_unchecked(self.engine.khe, self.engine.phi[i][cols[q]][t], enc_xi[q][t])
         return forced
+
+
+def _wait_readable(conn: socket.socket, timeout_s: float, spin: bool) -> bool:
+    """Wait up to ``timeout_s`` for data: in select, or by polling (`realtime.spins`)."""
+    if not spin:
+        return bool(select.select([conn], [], [], timeout_s)[0])
+    give_up = time.monotonic() + timeout_s
+    while time.monotonic() < give_up:
+        if select.select([conn], [], [], 0.0)[0]:
+            return True
+    return False

@@ -66,7 +66,10 @@ def write_key_files(pk_path, skd_path, skh_path, pk, skd, skh, overwrite: bool =
         path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
     fp = pk.fingerprint()
     _write(paths["pk"], _hexdoc("public", fp, pk, _PK_FIELDS), 0o644, overwrite)
-    _write(paths["skd"], _hexdoc("decryption", fp, skd, _SKD_FIELDS), 0o600, overwrite)
+    skd_doc = _hexdoc("decryption", fp, skd, _SKD_FIELDS)
+    if skd.alpha is not None:
+        skd_doc["alpha"] = format(int(skd.alpha), "x")
+    _write(paths["skd"], skd_doc, 0o600, overwrite)
     _write(paths["skh"], _hexdoc("homomorphic", fp, skh, _SKH_FIELDS), 0o600, overwrite)
     return paths
 
@@ -115,9 +118,16 @@ def _check_set(path, doc: dict, pk: PublicKey | None) -> None:
 
 
 def load_decryption_key(path, pk: PublicKey | None = None) -> DecryptionKey:
+    """sk_d; its optional ``alpha`` (log_g0 g1, see `DecryptionKey`) is checked against pk when given."""
     doc = _read(path, "decryption", secret=True)
     _check_set(path, doc, pk)
-    return DecryptionKey(**_ints(path, doc, _SKD_FIELDS))
+    fields = _ints(path, doc, _SKD_FIELDS)
+    if "alpha" in doc:
+        alpha = _ints(path, doc, ("alpha",))["alpha"]
+        if pk is not None and pow(pk.g0, alpha, pk.p) != pk.g1:
+            raise KeyFileError(f"{path}: field alpha does not belong to this public key (g0^alpha ≠ g1)")
+        fields["alpha"] = alpha
+    return DecryptionKey(**fields)
 
 
 def load_homomorphic_key(path, pk: PublicKey | None = None) -> HomomorphicKey:

@@ -21,6 +21,11 @@ the oracle's Dec and Eval accept (`tests/test_khe_fast.py`).  What changes is wh
    bases (Dec's k0, k1, k̂0, k̂1; the tag-base exponents), and π^(−1) computed directly as
    x0^(q−k0) x1^(q−k1) (elements of G have order q), saving the modular inversion.
 
+6. **Dec with α = log_g0 g1** (kept in sk_d by Gen, see `DecryptionKey`): for a DH pair
+   x1 = x0^α, π̂' = x0^κ̂, η' = f(x0^(τ0 + δτ1)) and π^(−1) = x0^(q−κ) with the exponents folded
+   once (κ = k0 + αk1, ...): four exponentiations per ciphertext instead of six, exactly the same
+   values.  A non-DH pair falls back to the paper's formulas.
+
 Membership in G is checked with gmpy2.legendre (same answer as Euler's criterion, far cheaper).
 """
 from __future__ import annotations
@@ -77,11 +82,23 @@ class FastKHE:
         self.q = mpz(pk.q)
         self.width = pk.width
         self._bases = [mpz(v) for v in (pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1)]
+        self._alpha = None
         if skd is not None:
             skh = skd.homomorphic_key
+            q = self.q
             self._k_hat = (mpz(skd.k_hat0), mpz(skd.k_hat1))
             # π^(−1) = x0^(−k0) x1^(−k1) = x0^(q−k0) x1^(q−k1) in a group of order q.
-            self._k_inv = ((self.q - skd.k0) % self.q, (self.q - skd.k1) % self.q)
+            self._k_inv = ((q - skd.k0) % q, (q - skd.k1) % q)
+            if skd.alpha is not None:
+                if gmpy2.powmod(self._bases[0], skd.alpha, self.p) != self._bases[1]:
+                    raise ValueError("the decryption key's alpha does not belong to this public key")
+                # For a DH pair (x1 = x0^α): x0^a x1^b = x0^(a + αb).  Exponents of Dec, folded:
+                a = mpz(skd.alpha)
+                self._alpha = a
+                self._kappa_hat = (skd.k_hat0 + a * skd.k_hat1) % q  # π̂' = x0^κ̂
+                self._kappa_inv = (q - (skd.k0 + a * skd.k1) % q) % q  # π^(−1) = x0^(q − κ)
+                # η' = f(x0^(τ0 + δ τ1)), τ0 = k̃00 + α k̃01, τ1 = k̃10 + α k̃11
+                self._tau = ((skd.k_tilde00 + a * skd.k_tilde01) % q, (skd.k_tilde10 + a * skd.k_tilde11) % q)
         self._has_skd = skd is not None
         if skh is not None:
             self._kt = tuple(mpz(v) for v in (skh.k_tilde00, skh.k_tilde01, skh.k_tilde10, skh.k_tilde11))
@@ -204,14 +221,52 @@ class FastKHE:
 
     # ---- Dec ---------------------------------------------------------------------------------
     def dec_many(self, cts: Sequence) -> list:
-        """Dec of each ciphertext: the plaintext (an mpz in G) or ⊥, in input order."""
+        """Dec of each ciphertext: the plaintext (an mpz in G) or ⊥, in input order.
+
+        With α in sk_d, a ciphertext whose (x0, x1) is a DH pair (x1 = x0^α, one batched
+        exponentiation to find out) is decrypted with four exponentiations instead of six, each
+        x0^a x1^b being x0^(a + αb) exactly.  Any other well-formed ciphertext (never produced by
+        Enc or Eval, but an attacker may send one) goes through the general six-exponentiation
+        path, so the result equals the oracle's on every input.
+        """
         if not self._has_skd:
             raise PermissionError("this key holder has no decryption key")
-        p, q = self.p, self.q
-        kt00, kt01, kt10, kt11 = self._kt
         out, idx, x0s, x1s = self._well_formed_subset(cts)
         if not idx:
             return out
+        if self._alpha is None:
+            self._dec_general(cts, out, idx, x0s, x1s)
+            return out
+        p, q = self.p, self.q
+        tau0, tau1 = self._tau
+        dh = gmpy2.powmod_base_list(x0s, self._alpha, p)
+        ph = gmpy2.powmod_base_list(x0s, self._kappa_hat, p)
+        good, general = [], []
+        for k, i in enumerate(idx):
+            if dh[k] != x1s[k]:
+                general.append(k)
+                continue
+            x0, x1, eps, pi_hat, eta = cts[i]
+            if ph[k] != pi_hat:
+                continue
+            delta = self._gamma(x0s[k], x1s[k], mpz(eps), mpz(pi_hat))
+            z = gmpy2.powmod(x0s[k], (tau0 + delta * tau1) % q, p)
+            if hmac.compare_digest(bytes(eta), self._f(z)):
+                good.append(k)
+        if good:
+            inv = gmpy2.powmod_base_list([x0s[k] for k in good], self._kappa_inv, p)
+            for n, k in enumerate(good):
+                i = idx[k]
+                out[i] = mpz(cts[i][2]) * inv[n] % p
+        if general:
+            self._dec_general(cts, out, [idx[k] for k in general], [x0s[k] for k in general], [x1s[k] for k in general])
+        return out
+
+    def _dec_general(self, cts: Sequence, out: list, idx: list, x0s: list, x1s: list) -> None:
+        """Dec of the well-formed ciphertexts ``idx`` by the paper's formulas (six exponentiations,
+        the fixed-exponent ones batched), writing plaintexts into ``out``."""
+        p, q = self.p, self.q
+        kt00, kt01, kt10, kt11 = self._kt
         ph0 = gmpy2.powmod_base_list(x0s, self._k_hat[0], p)
         ph1 = gmpy2.powmod_base_list(x1s, self._k_hat[1], p)
         good = []
@@ -226,7 +281,7 @@ class FastKHE:
             if hmac.compare_digest(bytes(eta), self._f(z)):
                 good.append(k)
         if not good:
-            return out
+            return
         gx0 = [x0s[k] for k in good]
         gx1 = [x1s[k] for k in good]
         inv0 = gmpy2.powmod_base_list(gx0, self._k_inv[0], p)
@@ -234,7 +289,6 @@ class FastKHE:
         for n, k in enumerate(good):
             i = idx[k]
             out[i] = mpz(cts[i][2]) * inv0[n] % p * inv1[n] % p
-        return out
 
     def dec(self, c):
         return self.dec_many([c])[0]

@@ -9,6 +9,9 @@ arithmetic library independent of gmpy2), or gmpy2.mpz to time the same algorith
 Gen:  pk = (g0, g1, s, ŝ, s̃0, s̃1), sk_d = (k0, k1, k̂0, k̂1, k̃00, k̃01, k̃10, k̃11),
       sk_h = (k̃00, k̃01, k̃10, k̃11), with s = g0^k0 g1^k1, ŝ = g0^k̂0 g1^k̂1,
       s̃0 = g0^k̃00 g1^k̃01, s̃1 = g0^k̃10 g1^k̃11, all exponents uniform in Z_q.
+      g0, g1 "randomly chosen from G": g0 is a uniform generator and g1 = g0^α with α uniform
+      in [1, q−1], which is the same distribution; α is kept in sk_d for the optimised Dec
+      (this oracle's Dec never reads it).
 Enc:  ω ← Z_q; x0 = g0^ω, x1 = g1^ω, π = s^ω, ε = mπ, π̂ = ŝ^ω,
       δ = Γ(x0, x1, ε, π̂), η = f((s̃0 s̃1^δ)^ω).
 Dec:  π̂' = x0^k̂0 x1^k̂1, δ = Γ(x0, x1, ε, π̂), η' = f(x0^(k̃00 + δ k̃10) x1^(k̃01 + δ k̃11));
@@ -47,7 +50,8 @@ def gen(bits: int | None = None, p: int | None = None) -> tuple[PublicKey, Decry
         raise ValueError("p is not a safe prime")
     q = (p - 1) // 2
     g0 = group.random_generator(p)
-    g1 = group.random_generator(p)
+    alpha = 1 + group.random_exponent(q - 1)  # g1 = g0^α: uniform over G's generators, like g0
+    g1 = pow(g0, alpha, p)
     k0, k1, kh0, kh1, kt00, kt01, kt10, kt11 = (group.random_exponent(q) for _ in range(8))
     pk = PublicKey(
         p=p,
@@ -58,7 +62,7 @@ def gen(bits: int | None = None, p: int | None = None) -> tuple[PublicKey, Decry
         s_tilde0=pow(g0, kt00, p) * pow(g1, kt01, p) % p,
         s_tilde1=pow(g0, kt10, p) * pow(g1, kt11, p) % p,
     )
-    skd = DecryptionKey(k0, k1, kh0, kh1, kt00, kt01, kt10, kt11)
+    skd = DecryptionKey(k0, k1, kh0, kh1, kt00, kt01, kt10, kt11, alpha)
     return pk, skd, skd.homomorphic_key
 
 

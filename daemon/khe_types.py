@@ -104,7 +104,14 @@ class HomomorphicKey:
 
 @dataclass(frozen=True)
 class DecryptionKey:
-    """sk_d = (k0, k1, k̂0, k̂1, k̃00, k̃01, k̃10, k̃11): held only by the plant side."""
+    """sk_d = (k0, k1, k̂0, k̂1, k̃00, k̃01, k̃10, k̃11): held only by the plant side.
+
+    ``alpha`` (optional, not in the paper's sk_d) is α = log_g0 g1, which Gen knows because it
+    draws g1 as g0^α.  It changes no result of Dec, only its cost: for a ciphertext whose
+    (x0, x1) is a Diffie–Hellman pair (x1 = x0^α, true of every honest one) each
+    x0^a · x1^b equals x0^(a + αb), one exponentiation instead of two (`khe_fast`).  It
+    gives its holder nothing sk_d does not already give, and it is never in sk_h.
+    """
 
     k0: int
     k1: int
@@ -114,6 +121,7 @@ class DecryptionKey:
     k_tilde01: int
     k_tilde10: int
     k_tilde11: int
+    alpha: int | None = None
 
     def __repr__(self) -> str:
         return "DecryptionKey(<secret>)"

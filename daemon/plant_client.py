@@ -27,8 +27,9 @@ class ControllerRefused(Exception):
 
 
 class ControllerClient:
-    def __init__(self, address: str, hello: protocol.Hello, max_frame_bytes: int):
+    def __init__(self, address: str, hello: protocol.Hello, max_frame_bytes: int, spin: bool = False):
         self.address = address
+        self.spin = spin  # poll the socket instead of sleeping in select (`realtime.spins`)
         self.hello = hello
         self.max_frame = max_frame_bytes
         self.sock: socket.socket | None = None
@@ -96,9 +97,10 @@ class ControllerClient:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise ReplyTimeout("reply deadline passed")
-            r, _, _ = select.select([self.sock], [], [], left)
-            if not r:
-                raise ReplyTimeout("reply deadline passed")
+            if not self.spin:
+                r, _, _ = select.select([self.sock], [], [], left)
+                if not r:
+                    raise ReplyTimeout("reply deadline passed")
             try:
                 chunk = self.sock.recv(1 << 16)
             except BlockingIOError:

@@ -29,8 +29,10 @@ Faults (each forces 0 A for the cycle and holds x̌; the reason is logged):
     consistency the plant-side check Dec(Ψ̄) = Φ̄·ξ̄ failed (optional, see `consistency.py`)
     latched     policy 'latch': held at 0 A since an earlier fault, until re-armed (SIGUSR1)
 
-A cycle that ends after t_{k+1} is an overrun: it is counted and the schedule skips to the next
-future deadline rather than running the missed cycles back to back.
+A cycle that ends after t_{k+1} is an overrun: 0 A is written at once (the cycle's current has
+outlived its period), each skipped period counts as a deadline miss, and the schedule goes on at
+the next future deadline rather than running the missed cycles back to back.  So
+``deadline_misses`` = replies later than their deadline + periods skipped after overruns.
 """
 from __future__ import annotations
 
@@ -77,8 +79,11 @@ class PlantLoop:
         self.u_bound = cfg["crypto"]["u_bound_amperes"]
         self.crypto = PlantCrypto(pk, skd, cfg["crypto"]["gamma_phi"], cfg["crypto"]["gamma_xi"], self.n)
         self.width = pk.width
+        rt = d["realtime"]
+        self.spin_s = rt["spin_before_deadline_s"] if realtime.spins(rt) else 0.0
         self.client = ControllerClient(
-            cfg["transport"]["address"], protocol.Hello(pk.width, self.m, self.n, pk.fingerprint()), cfg["transport"]["max_frame_bytes"]
+            cfg["transport"]["address"], protocol.Hello(pk.width, self.m, self.n, pk.fingerprint()), cfg["transport"]["max_frame_bytes"],
+            spin=realtime.spins(rt),
         )
         self.reply_deadline = d["reply_deadline_s"]
         self.state_deadline = 0.95 * self.Ts
@@ -359,7 +364,7 @@ class PlantLoop:
         try:
             while k < n_cycles and not self._stop:
                 t_sched = t_start + k * self.Ts
-                _sleep_until(t_sched, self.clock)
+                _sleep_until(t_sched, self.clock, self.spin_s)
                 row = self.cycle(k, t_sched)
                 if self.cyclelog is not None:
                     self.cyclelog.append(row)
@@ -370,10 +375,13 @@ class PlantLoop:
                 end = self.clock()
                 next_k = k + 1
                 if end > t_start + next_k * self.Ts:
-                    # Overrun: count it and skip to the next deadline still in the future.
+                    # Overrun: the current written this cycle has outlived its period, so 0 A
+                    # now (never a stale command); count every period whose sample is skipped,
+                    # and go on at the next deadline still in the future rather than bursting.
+                    self._write(0.0, {"t": None})
                     self.overruns += 1
-                    self.deadline_misses += 1
                     next_k = int(math.floor((end - t_start) / self.Ts)) + 1
+                    self.deadline_misses += next_k - k - 1
                     # The pre-evaluation was for a skipped cycle: redo it in the time left
                     # before the next deadline (if that is too short, the next cycle is zeroed).
                     self.pre = self._pre_phase(next_k, t_start + (next_k - 1) * self.Ts)
@@ -392,12 +400,15 @@ class PlantLoop:
                          {"realtime_refused": refused, "key_bits": self.crypto.pk.bits, "controller": self.design.kind})
 
 
-def _sleep_until(deadline: float, clock) -> None:
+def _sleep_until(deadline: float, clock, spin_s: float = 0.0) -> None:
+    """Sleep until ``deadline``; the last ``spin_s`` seconds are spun, not slept (`realtime.spins`)."""
     while True:
         left = deadline - clock()
-        if left <= 0:
-            return
-        time.sleep(left)
+        if left <= spin_s:
+            break
+        time.sleep(left - spin_s)
+    while clock() < deadline:
+        pass
 
 
 def _only_row(forced: dict, i: int) -> dict:

@@ -61,6 +61,18 @@ def bound_gil_handover() -> None:
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
+def spins(rt: dict) -> bool:
+    """Whether a process waits by spinning (`wait`: spin, or auto with a CPU of its own).
+
+    Why: a sleeping CPU takes time to wake.  On this project's 2-core VM a blocked process
+    answered a socket in 280 µs median (p99.9 2.9 ms) against 57 µs (0.48 ms) when it spun,
+    and a sleep to the period's start woke 164 µs late median (p99.9 3.9 ms) against 1 µs
+    (0.57 ms) with the last 0.5 ms spun (`khe-stage bench-wakeup` measures both).  The cost is a busy core,
+    which is why auto spins only for a process pinned to CPUs of its own.
+    """
+    return rt["wait"] == "spin" or (rt["wait"] == "auto" and bool(rt["cpus"]))
+
+
 def freeze_gc(enabled: bool) -> None:
     """Move everything allocated so far out of the collector's reach and stop automatic runs,
     so that no collection pause lands inside a cycle (the loop collects between runs instead)."""

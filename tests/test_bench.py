@@ -11,7 +11,7 @@ def run(*args):
 def test_bench_json_has_every_phase_for_both_implementations():
     r = json.loads(run("--bits", "40", "--trials", "3", "--json").stdout)
     assert r["bits"] == 40 and r["trials"] == 3
-    for impl in ("textbook", "optimized"):
+    for impl in ("textbook", "optimized", "optimized_no_alpha"):
         for phase in ("enc_ms", "eval_ms", "dec_ms", "total_ms"):
             s = r[impl][phase]
             assert 0 < s["min"] <= s["median"] <= s["max"]
@@ -26,3 +26,17 @@ def test_bench_sweep_with_plot(tmp_path):
     assert [r["bits"] for r in rows] == [40, 60]
     assert "40 bits" in out.stderr and "60 bits" in out.stderr  # progress while it runs
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_wakeup_reports_both_waits_both_ways():
+    out = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "bench-wakeup", "--samples", "30", "--period", "0.002"],
+                         capture_output=True, text=True, check=True).stdout
+    r = json.loads(out)
+    assert r["samples"] == 30
+    for measure in ("socket_rtt_us", "wake_late_us"):
+        for mode in ("block", "spin"):
+            s = r[measure][mode]
+            assert s["samples"] == 30 and 0 <= s["p50"] <= s["p99"] <= s["p99_9"] <= s["max"]
+            assert 0 <= s["over_1ms"] <= 30
+    # a round trip to another process cannot take zero time
+    assert r["socket_rtt_us"]["spin"]["p50"] > 0

@@ -56,6 +56,20 @@ def test_wrong_kind_wrong_set_and_garbage_are_refused(tmp_path, keyset, small_ke
         keyfiles.load_public_key(tmp_path / "missing.json")
 
 
+def test_alpha_is_optional_and_checked_against_the_public_key(tmp_path, keyset, small_keyset):
+    pk, skd, skh = keyset
+    paths = keyfiles.write_keys(tmp_path, pk, skd, skh)
+    doc = json.loads(paths["skd"].read_text())
+    assert int(doc["alpha"], 16) == skd.alpha and "alpha" not in json.loads(paths["skh"].read_text())
+    del doc["alpha"]  # a key file from before α was kept: loads, and Dec takes the general path
+    paths["skd"].write_text(json.dumps(doc))
+    assert keyfiles.load_decryption_key(paths["skd"], pk).alpha is None
+    doc["alpha"] = format(small_keyset[1].alpha, "x")
+    paths["skd"].write_text(json.dumps(doc))
+    with pytest.raises(keyfiles.KeyFileError, match="alpha does not belong"):
+        keyfiles.load_decryption_key(paths["skd"], pk)
+
+
 def test_existing_keys_are_not_overwritten(tmp_path, keyset):
     keyfiles.write_keys(tmp_path, *keyset)
     with pytest.raises(keyfiles.KeyFileError, match="refusing to overwrite"):

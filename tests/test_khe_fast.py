@@ -1,4 +1,5 @@
 """The optimised path is the oracle, arranged differently: same inputs, same outputs."""
+import dataclasses
 import secrets
 
 import pytest
@@ -7,7 +8,7 @@ from hypothesis import strategies as st
 
 from khe_stage.daemon import khe_textbook as T
 from khe_stage.daemon.khe_fast import FastKHE
-from khe_stage.daemon.khe_types import BOTTOM
+from khe_stage.daemon.khe_types import BOTTOM, Ciphertext, f_hash, gamma_hash
 
 omegas = st.integers(min_value=0, max_value=2**130)
 
@@ -71,9 +72,12 @@ def _variants(pk, c):
     yield (1, 2, 3)
 
 
-def test_dec_and_verify_agree_with_the_oracle_on_valid_falsified_and_malformed(keyset, fast):
+@pytest.mark.parametrize("with_alpha", [True, False], ids=["alpha", "no-alpha"])
+def test_dec_and_verify_agree_with_the_oracle_on_valid_falsified_and_malformed(keyset, fast, with_alpha):
     pk, skd, skh = keyset
-    plant, ctrl = fast
+    _, ctrl = fast
+    assert skd.alpha is not None  # Gen keeps α; the other case is a key file written without it
+    plant = FastKHE(pk, skd=skd if with_alpha else dataclasses.replace(skd, alpha=None))
     base = [T.enc(pk, element(pk, k)) for k in (2, 3, 5)]
     base.append(T.eval_(pk, skh, base[0], base[1]))
     cases = [v for c in base for v in _variants(pk, c)]
@@ -93,3 +97,35 @@ def test_a_key_without_skd_cannot_decrypt(keyset):
         FastKHE(pk, skh=skh).dec(T.enc(pk, element(pk, 2)))
     with pytest.raises(PermissionError):
         FastKHE(pk).verify(T.enc(pk, element(pk, 2)))
+
+
+def _insider_non_dh_ciphertext(pk, skd, m):
+    """A ciphertext with x1 ≠ x0^α whose π̂ and η are right: only a holder of sk_d can make one.
+    The oracle's Dec accepts it (the paper's Dec never asks whether (x0, x1) is a DH pair)."""
+    p, q = pk.p, pk.q
+    a, b = 3 + secrets.randbelow(q - 4), 3 + secrets.randbelow(q - 4)
+    x0, x1 = pow(pk.g0, a, p), pow(pk.g1, b, p)
+    eps = m * pow(x0, skd.k0, p) * pow(x1, skd.k1, p) % p
+    pi_hat = pow(x0, skd.k_hat0, p) * pow(x1, skd.k_hat1, p) % p
+    d = gamma_hash(pk, x0, x1, eps, pi_hat)
+    z = pow(x0, (skd.k_tilde00 + d * skd.k_tilde10) % q, p) * pow(x1, (skd.k_tilde01 + d * skd.k_tilde11) % q, p) % p
+    return Ciphertext(x0, x1, eps, pi_hat, f_hash(pk, z))
+
+
+def test_a_non_dh_pair_takes_the_general_path_and_still_equals_the_oracle(keyset, fast):
+    pk, skd, _ = keyset
+    plant, _ = fast
+    m = element(pk, 77)
+    odd = _insider_non_dh_ciphertext(pk, skd, m)
+    assert pow(odd.x0, skd.alpha, pk.p) != odd.x1  # the α shortcut does not apply to it
+    honest = T.enc(pk, element(pk, 5))
+    assert T.dec(pk, skd, odd) == m
+    # Mixed in one batch with honest ciphertexts, in both orders: each gets the oracle's answer.
+    assert plant.dec_many([honest, odd, honest]) == [element(pk, 5), m, element(pk, 5)]
+    assert plant.dec_many([odd, odd._replace(eta=bytes(32))]) == [m, BOTTOM]
+
+
+def test_an_alpha_of_another_key_is_refused(keyset):
+    pk, skd, _ = keyset
+    with pytest.raises(ValueError, match="alpha"):
+        FastKHE(pk, skd=dataclasses.replace(skd, alpha=skd.alpha + 1))

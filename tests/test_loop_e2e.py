@@ -243,3 +243,50 @@ def test_a_failing_run_still_leaves_its_log_and_summary(tmp_path, monkeypatch):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["failed"] and summary["cycles"] == len(rows)
     assert summary["controller_exit_code"] == 0  # and the controller was stopped cleanly
+
+
+def test_an_overrun_writes_zero_at_once_and_counts_every_skipped_period(tmp_path, keyset):
+    from khe_stage.drivers.sim import SimDriver
+
+    class RecordingDriver(SimDriver):
+        reads = 0
+        writes: list = []
+
+        def read_position_m(self):
+            RecordingDriver.reads += 1
+            return super().read_position_m()
+
+        def _write_current_hw(self, amperes):
+            RecordingDriver.writes.append((RecordingDriver.reads, amperes))
+            super()._write_current_hw(amperes)
+
+    class StallingMetrics:
+        """Stalls 35 ms after cycle 40 is complete: only the overrun path can react to it."""
+
+        def cycle_done(self, row, misses):
+            if row["k"] == 40:
+                time.sleep(0.035)
+
+        def overrun(self, skipped):
+            self.skipped = skipped
+
+    cfg_path = write_config(tmp_path, keyset=keyset, reference={"profile": "steps", "steps": [[0.0, 0.02]]})
+    cfg = config.load(cfg_path)
+    ctl = start_controller(tmp_path, cfg_path)
+    metrics = StallingMetrics()
+    try:
+        loop, log = make_plant_loop(cfg, tmp_path / "log.csv", driver=RecordingDriver.from_config(cfg["driver"]), metrics=metrics)
+        try:
+            with loop.driver:
+                summary = loop.run(1.0)
+        finally:
+            log.close()
+    finally:
+        ctl.stop()
+    ks = [int(r["k"]) for r in rows_of(tmp_path / "log.csv")]
+    after = ks[ks.index(40) + 1]
+    assert after - 40 - 1 >= 3 and metrics.skipped == after - 40 - 1  # the swallowed periods have no row ...
+    assert summary["overruns"] >= 1 and summary["deadline_misses"] >= after - 40 - 1  # ... and each is a miss
+    # cycle 40 (the 41st read) wrote its current, then 0 A came before the next cycle's read
+    during = [a for n, a in RecordingDriver.writes if n == 41]
+    assert during[0] != 0.0 and during[-1] == 0.0

@@ -3,8 +3,8 @@
 For the paper's 6×7 Φ, one trial times, for each implementation:
 
     enc_ms    Enc of the 7 ξ components, both θ (14 Enc)
-    eval_ms   Eval of all 84 products, both θ (168 Eval, including input verification)
-    dec_ms    Dec+ of all 84 products (168 Dec, then the sums)
+    eval_ms   Eval of all 42 products Φ_ij ξ_j, both θ (84 Eval, including input verification)
+    dec_ms    Dec+ of all 42 products (84 Dec, then the sums)
     total_ms  enc + eval + dec
     offline_ms (optimized only) the randomizers and Φ-side products prepared for the next period:
               work moved out of the critical path, which must still fit in the period.
@@ -14,11 +14,15 @@ Implementations, measured side by side in the same process and the same trial lo
     textbook        khe_textbook on plain Python ints: the oracle, exactly the paper's algorithms
     textbook_gmpy2  the same code on gmpy2.mpz numbers: isolates the arithmetic library's share
     optimized       khe_fast through PlantCrypto / ControllerEngine: what the loop runs
+    optimized_no_alpha  the same, with a decryption key lacking α (a key file from before α was
+                    kept): Dec by the paper's six exponentiations, so dec_ms of the two shows
+                    what α saves
 
 Ratios are of medians within one run (the machine is shared; compare ratios, not absolutes).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import statistics
 import sys
@@ -44,7 +48,7 @@ def _xi_for_trial(k: int) -> list[float]:
 
 def _as_mpz(pk, skd):
     pkm = PublicKey(*(mpz(getattr(pk, f)) for f in ("p", "g0", "g1", "s", "s_hat", "s_tilde0", "s_tilde1")))
-    skdm = DecryptionKey(*(mpz(v) for v in vars(skd).values()))
+    skdm = DecryptionKey(*(None if v is None else mpz(v) for v in vars(skd).values()))
     return pkm, skdm, skdm.homomorphic_key
 
 
@@ -105,17 +109,20 @@ def bench_bits(bits: int, trials: int, progress=None) -> dict:
     pkm, skdm, skhm = _as_mpz(pk, skd)
     enc_phi_m = [[tuple(type(c)(*(mpz(v) for v in c[:4]), c[4]) for c in pair) for pair in row] for row in enc_phi.cts]
     plant = ep.PlantCrypto(pk, skd, gamma_phi, gamma_xi, 7)
+    plant_no_alpha = ep.PlantCrypto(pk, dataclasses.replace(skd, alpha=None), gamma_phi, gamma_xi, 7)
     engine = ep.ControllerEngine(pk, skh, enc_phi)
-    plant.refill()
-    engine.refill()
+    for p in (plant, plant_no_alpha, engine):
+        p.refill()
     gamma_psi = gamma_phi * gamma_xi
-    samples = {name: {k: [] for k in PHASES + ("offline_ms",)} for name in ("textbook", "textbook_gmpy2", "optimized")}
+    names = ("textbook", "textbook_gmpy2", "optimized", "optimized_no_alpha")
+    samples = {name: {k: [] for k in PHASES + ("offline_ms",)} for name in names}
     for k in range(trials):
         xi = _xi_for_trial(k)
         runs = {
             "textbook": _textbook_trial(pk, skd, skh, enc_phi.cts, xi, gamma_xi, gamma_psi),
             "textbook_gmpy2": _textbook_trial(pkm, skdm, skhm, enc_phi_m, xi, gamma_xi, gamma_psi),
             "optimized": _optimized_trial(plant, engine, xi),
+            "optimized_no_alpha": _optimized_trial(plant_no_alpha, engine, xi),
         }
         ref = runs["textbook"][1].values
         for name, (t, res) in runs.items():
@@ -132,6 +139,7 @@ def bench_bits(bits: int, trials: int, progress=None) -> dict:
     t, o = out["textbook"]["total_ms"]["median"], out["optimized"]["total_ms"]["median"]
     out["speedup_total_vs_textbook"] = t / o
     out["speedup_total_vs_textbook_gmpy2"] = out["textbook_gmpy2"]["total_ms"]["median"] / o
+    out["speedup_dec_alpha"] = out["optimized_no_alpha"]["dec_ms"]["median"] / out["optimized"]["dec_ms"]["median"]
     return out
 
 
@@ -194,6 +202,8 @@ def main(args) -> int:
                 f"textbook_gmpy2 {r['textbook_gmpy2']['total_ms']['median']:.2f} ms, "
                 f"optimized {r['optimized']['total_ms']['median']:.2f} ms "
                 f"(+{r['optimized']['offline_ms']['median']:.2f} ms offline); "
-                f"speed-up {r['speedup_total_vs_textbook']:.1f}x / {r['speedup_total_vs_textbook_gmpy2']:.1f}x"
+                f"speed-up {r['speedup_total_vs_textbook']:.1f}x / {r['speedup_total_vs_textbook_gmpy2']:.1f}x; "
+                f"Dec+ {r['optimized']['dec_ms']['median']:.2f} ms with α vs {r['optimized_no_alpha']['dec_ms']['median']:.2f} ms "
+                f"without ({r['speedup_dec_alpha']:.2f}x)"
             )
     return 0

@@ -70,6 +70,7 @@ def main(argv=None) -> int:
         ("mitm", "mitm", "EXPERIMENT ONLY: man-in-the-middle proxy between daemon and controller"),
         ("experiment", "experiment", "the paper's experiments on the simulated stage, with figures and report.md"),
         ("bench-metrics", "bench_metrics", "cost of the metric updates on the loop's thread, with and without a scraper"),
+        ("bench-wakeup", "bench_wakeup", "how late this machine wakes a blocked vs a spinning process (choice of realtime.wait)"),
     ):
         p = sub.add_parser(name, help=helptext)
         mod = __import__(f"khe_stage.tools.{module}", fromlist=["add_arguments", "main"])
