@@ -218,6 +218,7 @@ class ControllerEngine:
     def refill(self, budget: int | None = None) -> bool:
         """Offline: a prepared (randomized, Φ-folded) Eval for every component lacking one, or
         for at most ``budget`` of them.  Returns True when nothing is left to prepare."""
+        todo = []
         for i in range(self.m):
             for j in range(self.n):
                 for t in range(2):
@@ -225,12 +226,13 @@ class ControllerEngine:
                         vp = self.verified_phi(i, j, t)
                         if vp is BOTTOM:
                             continue  # a falsified component has nothing to prepare (and must not spin)
-                        if budget is not None:
-                            if budget <= 0:
-                                return False
-                            budget -= 1
-                        self._prepared[i][j][t] = self.khe.prepare(vp, self.khe.randomizers(1)[0])
-        return True
+                        todo.append((i, j, t, vp))
+        finished = budget is None or len(todo) <= budget
+        if not finished:
+            todo = todo[: max(0, budget)]
+        for (i, j, t, vp), rnd in zip(todo, self.khe.randomizers(len(todo))):
+            self._prepared[i][j][t] = self.khe.prepare(vp, rnd)
+        return finished
 
     def verify_xi(self, enc_xi) -> list:
         """Verified(Enc(ξ̄_j^θ)) or ⊥ for each given pair: once per request, whatever the number of rows."""

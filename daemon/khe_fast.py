@@ -140,13 +140,13 @@ class FastKHE:
 
     # ---- randomizers (offline) ------------------------------------------------------------
     def randomizers(self, n: int) -> list[Randomizer]:
-        """n fresh randomizers; 6 exponentiations each, meant for idle time."""
+        """n fresh randomizers; 6 exponentiations each (one batched call per base), for idle time."""
+        if n <= 0:
+            return []
         q, p = int(self.q), self.p
-        out = []
-        for _ in range(n):
-            w = mpz(secrets.randbelow(q))
-            out.append(Randomizer(*[gmpy2.powmod(b, w, p) for b in self._bases]))
-        return out
+        ws = [mpz(secrets.randbelow(q)) for _ in range(n)]
+        per_base = [gmpy2.powmod_exp_list(b, ws, p) for b in self._bases]
+        return [Randomizer(*vals) for vals in zip(*per_base)]
 
     def randomizer_from_omega(self, omega: int) -> Randomizer:
         """The randomizer of a given ω (for equality tests against the oracle only)."""
@@ -231,20 +231,38 @@ class FastKHE:
         """
         if not self._has_skd:
             raise PermissionError("this key holder has no decryption key")
-        out, idx, x0s, x1s = self._well_formed_subset(cts)
+        if self._alpha is None:
+            out, idx, x0s, x1s = self._well_formed_subset(cts)
+            if idx:
+                self._dec_general(cts, out, idx, x0s, x1s)
+            return out
+        # Shape, ranges, and membership of x0 and ε only: a DH pair's x1 = x0^α and an accepted
+        # π̂ = x0^κ̂ are in G because x0 is.  Anything else goes to the general path, which
+        # checks the full shape (`well_formed`) as the oracle does.
+        out = [BOTTOM] * len(cts)
+        idx, x0s, x1s = [], [], []
+        p, q = self.p, self.q
+        legendre = gmpy2.legendre
+        for i, c in enumerate(cts):
+            try:
+                x0, x1, eps, pi_hat, eta = c
+                if (isinstance(eta, (bytes, bytearray)) and len(eta) == ETA_BYTES and 1 <= x0 < p and 1 <= x1 < p
+                        and 1 <= eps < p and 1 <= pi_hat < p and legendre(x0, p) == 1 and legendre(eps, p) == 1):
+                    idx.append(i)
+                    x0s.append(mpz(x0))
+                    x1s.append(mpz(x1))
+            except (TypeError, ValueError):
+                pass
         if not idx:
             return out
-        if self._alpha is None:
-            self._dec_general(cts, out, idx, x0s, x1s)
-            return out
-        p, q = self.p, self.q
         tau0, tau1 = self._tau
         dh = gmpy2.powmod_base_list(x0s, self._alpha, p)
         ph = gmpy2.powmod_base_list(x0s, self._kappa_hat, p)
         good, general = [], []
         for k, i in enumerate(idx):
             if dh[k] != x1s[k]:
-                general.append(k)
+                if self.well_formed(cts[i]):
+                    general.append(k)
                 continue
             x0, x1, eps, pi_hat, eta = cts[i]
             if ph[k] != pi_hat:

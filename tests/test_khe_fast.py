@@ -129,3 +129,19 @@ def test_an_alpha_of_another_key_is_refused(keyset):
     pk, skd, _ = keyset
     with pytest.raises(ValueError, match="alpha"):
         FastKHE(pk, skd=dataclasses.replace(skd, alpha=skd.alpha + 1))
+
+
+def test_batched_randomizers_are_six_powers_of_one_fresh_omega(keyset, fast):
+    pk, skd, _ = keyset
+    plant, _ = fast
+    p, q, a = pk.p, pk.q, skd.alpha
+    rnds = plant.randomizers(5)
+    assert len(rnds) == 5 and len({r.r0 for r in rnds}) == 5  # a fresh ω each
+    for r in rnds:
+        # every base is g0 to a known power, so each component is r0 = g0^ω to that power
+        assert r.r1 == pow(r.r0, a, p)
+        assert r.rs == pow(r.r0, (skd.k0 + a * skd.k1) % q, p)
+        assert r.rs_hat == pow(r.r0, (skd.k_hat0 + a * skd.k_hat1) % q, p)
+        assert r.rt0 == pow(r.r0, (skd.k_tilde00 + a * skd.k_tilde01) % q, p)
+        assert r.rt1 == pow(r.r0, (skd.k_tilde10 + a * skd.k_tilde11) % q, p)
+    assert plant.randomizers(0) == []
