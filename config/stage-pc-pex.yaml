@@ -28,7 +28,7 @@ daemon:
   log_csv: /var/log/khe-stage/cycles.csv
   realtime: {required: true, priority: 80, cpus: [3], mlockall: true, gc_freeze: true}
 controller_process:
-  realtime: {required: true, priority: 70, cpus: [2], mlockall: true}
+  realtime: {required: true, priority: 70, cpus: [2], mlockall: true, wait: block}  # a spinning SCHED_FIFO task would starve CPU 2
 metrics:
   enabled: true
 reference:

@@ -89,7 +89,8 @@ def _realtime_section(gc_when: str) -> Section:
             "wait": Key(
                 "str",
                 "how to wait for the socket: spin (poll, never sleep: the CPU stays out of idle states, "
-                "a VM's vCPU stays scheduled), block (sleep in the kernel), auto = spin when cpus is set",
+                "a VM's vCPU stays scheduled; a SCHED_FIFO spinner starves its CPU), block (sleep in the kernel), "
+                "auto = spin when cpus is set",
                 "auto",
                 choices=("auto", "spin", "block"),
             ),

@@ -122,6 +122,10 @@ def summarize(rows: list[dict], period_s: float, deadline_misses: int, overruns:
             for name in ("enc_ms", "wait_u_ms", "dec_ms", "pre_ms", "pre_wait_ms", "pre_dec_ms", "start_jitter_ms")
         },
         "detections": detection_episodes(rows),
+        # Cycles that began more than 1 ms after their deadline: the loop was not running when it
+        # should have woken (on a VM, the host did not schedule it).  Tells machine stalls from
+        # the loop's own overruns when reading deadline_misses.
+        "late_starts_over_1ms": sum(1 for r in rows if (r.get("start_jitter_ms") or 0.0) > 1.0),
     }
     for r in rows:
         if r["zeroed"]:

@@ -64,11 +64,12 @@ def bound_gil_handover() -> None:
 def spins(rt: dict) -> bool:
     """Whether a process waits by spinning (`wait`: spin, or auto with a CPU of its own).
 
-    Why: a sleeping CPU takes time to wake.  On this project's 2-core VM a blocked process
-    answered a socket in 280 µs median (p99.9 2.9 ms) against 57 µs (0.48 ms) when it spun,
-    and a sleep to the period's start woke 164 µs late median (p99.9 3.9 ms) against 1 µs
-    (0.57 ms) with the last 0.5 ms spun (`khe-stage bench-wakeup` measures both).  The cost is a busy core,
-    which is why auto spins only for a process pinned to CPUs of its own.
+    Why: a sleeping CPU takes time to wake.  On this project's 2-core VM (`khe-stage bench-wakeup
+    --samples 3000`) a blocked process answered a socket in 179 µs median (p99.9 2.4 ms) against
+    38 µs (0.28 ms) when it spun, and a sleep to the period's start woke 162 µs late median against
+    2 µs with the last 0.5 ms spun.  The cost is a busy core, which is why auto spins only for a
+    process pinned to CPUs of its own.  A SCHED_FIFO process that spins starves everything else on
+    its CPU: give it ``wait: block`` unless the CPU is isolated for it.
     """
     return rt["wait"] == "spin" or (rt["wait"] == "auto" and bool(rt["cpus"]))
 
