@@ -364,7 +364,7 @@ class PlantLoop:
         try:
             while k < n_cycles and not self._stop:
                 t_sched = t_start + k * self.Ts
-                _sleep_until(t_sched, self.clock, self.spin_s)
+                realtime.sleep_until(t_sched, self.spin_s, self.clock)
                 row = self.cycle(k, t_sched)
                 if self.cyclelog is not None:
                     self.cyclelog.append(row)
@@ -398,17 +398,6 @@ class PlantLoop:
         rows = self.cyclelog.rows if self.cyclelog is not None else []
         return summarize(rows, self.Ts, self.deadline_misses, self.overruns,
                          {"realtime_refused": refused, "key_bits": self.crypto.pk.bits, "controller": self.design.kind})
-
-
-def _sleep_until(deadline: float, clock, spin_s: float = 0.0) -> None:
-    """Sleep until ``deadline``; the last ``spin_s`` seconds are spun, not slept (`realtime.spins`)."""
-    while True:
-        left = deadline - clock()
-        if left <= spin_s:
-            break
-        time.sleep(left - spin_s)
-    while clock() < deadline:
-        pass
 
 
 def _only_row(forced: dict, i: int) -> dict:

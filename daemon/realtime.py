@@ -10,6 +10,7 @@ import ctypes.util
 import gc
 import logging
 import os
+import time
 
 from .errors import UserError
 
@@ -72,6 +73,17 @@ def spins(rt: dict) -> bool:
     its CPU: give it ``wait: block`` unless the CPU is isolated for it.
     """
     return rt["wait"] == "spin" or (rt["wait"] == "auto" and bool(rt["cpus"]))
+
+
+def sleep_until(deadline: float, spin_s: float = 0.0, clock=time.monotonic) -> None:
+    """Sleep until ``deadline`` (seconds on ``clock``); the last ``spin_s`` seconds are spun."""
+    while True:
+        left = deadline - clock()
+        if left <= spin_s:
+            break
+        time.sleep(left - spin_s)
+    while clock() < deadline:
+        pass
 
 
 def freeze_gc(enabled: bool) -> None:

@@ -290,3 +290,16 @@ def test_an_overrun_writes_zero_at_once_and_counts_every_skipped_period(tmp_path
     # cycle 40 (the 41st read) wrote its current, then 0 A came before the next cycle's read
     during = [a for n, a in RecordingDriver.writes if n == 41]
     assert during[0] != 0.0 and during[-1] == 0.0
+
+
+def test_both_processes_spinning_serve_a_clean_run(tmp_path, keyset):
+    cfg_path = write_config(tmp_path, keyset=keyset, daemon={"realtime": {"wait": "spin"}},
+                            controller_process={"realtime": {"wait": "spin"}})
+    ctl = start_controller(tmp_path, cfg_path)
+    try:
+        loop, summary, rows = run_loop(cfg_path, 2.0, tmp_path)
+    finally:
+        assert ctl.stop() == 0  # a spinning controller still stops cleanly on SIGTERM
+    assert loop.client.spin and loop.spin_s == 0.0005
+    assert len(rows) >= 180 and sum(1 for r in rows if not r["fault"]) >= 0.9 * len(rows)
+    assert all(float(r["u_a"]) == float(r["u_check_a"]) for r in rows if not r["fault"])

@@ -51,3 +51,33 @@ def test_metric_names_units_and_buckets():
     c.request_done(0.002, [(5, 5, 2)])
     text = generate_latest(c.registry).decode()
     assert "khe_stage_controller_requests_total 1.0" in text and 'khe_stage_controller_eval_bottoms_total{component="5.5.2"} 1.0' in text
+
+
+def test_sleep_until_sleeps_to_the_spin_margin_then_spins_to_the_deadline(monkeypatch):
+    t = [0.0]
+    slept = []
+
+    def fake_sleep(s):
+        slept.append(s)
+        t[0] += s + 0.0001  # a sleep ends a little late, as on any machine
+
+    def clock():
+        t[0] += 1e-6  # every look at the clock costs a little time
+        return t[0]
+
+    monkeypatch.setattr(realtime.time, "sleep", fake_sleep)
+    realtime.sleep_until(0.010, spin_s=0.0005, clock=clock)
+    assert t[0] >= 0.010  # never returns early
+    assert len(slept) == 1 and abs(slept[0] - 0.0095) < 1e-5  # slept only to the margin, spun the rest
+    slept.clear()
+    t[0] = 0.0
+    realtime.sleep_until(0.010, clock=clock)  # no margin: sleeps to the deadline itself
+    assert t[0] >= 0.010 and abs(sum(slept) - 0.010) < 1e-4
+
+
+def test_spins_only_when_asked_or_pinned():
+    base = {"wait": "auto", "cpus": []}
+    assert not realtime.spins(base)
+    assert realtime.spins({**base, "cpus": [0]})
+    assert realtime.spins({**base, "wait": "spin"})
+    assert not realtime.spins({"wait": "block", "cpus": [0]})

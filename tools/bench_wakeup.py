@@ -20,6 +20,8 @@ import os
 import socket
 import time
 
+from ..daemon.realtime import sleep_until
+
 SPIN_MARGIN_S = 0.0005
 
 
@@ -77,7 +79,7 @@ def socket_rtt(spin: bool, samples: int, period: float, cpus) -> list[float]:
     try:
         t0 = time.monotonic() + 0.05
         for k in range(samples):
-            _sleep_spin(t0 + k * period, SPIN_MARGIN_S)  # the requester's own wake-up is not measured
+            sleep_until(t0 + k * period, SPIN_MARGIN_S)  # the requester's own wake-up is not measured
             t = time.monotonic()
             a.send(b"x" * 16)
             a.recv(64)
@@ -89,19 +91,12 @@ def socket_rtt(spin: bool, samples: int, period: float, cpus) -> list[float]:
     return out
 
 
-def _sleep_spin(deadline: float, margin: float) -> None:
-    while (left := deadline - time.monotonic()) > margin:
-        time.sleep(left - margin)
-    while time.monotonic() < deadline:
-        pass
-
-
 def wake_late(spin: bool, samples: int, period: float) -> list[float]:
     out = []
     t0 = time.monotonic() + 0.05
     for k in range(samples):
         deadline = t0 + k * period
-        _sleep_spin(deadline, SPIN_MARGIN_S if spin else 0.0)
+        sleep_until(deadline, SPIN_MARGIN_S if spin else 0.0)
         out.append(time.monotonic() - deadline)
         _busy(0.3 * period)
     return out
