@@ -101,7 +101,10 @@ def detection_episodes(rows: list[dict]) -> list[dict]:
     return out
 
 
-def summarize(rows: list[dict], period_s: float, deadline_misses: int, overruns: int, extra: dict | None = None) -> dict:
+def summarize(rows: list[dict], period_s: float, deadline_misses: int, overruns: int, skipped_periods: int = 0,
+              extra: dict | None = None) -> dict:
+    """The run's summary.  ``deadline_misses`` counts late replies and skipped periods; its fraction
+    is of all scheduled periods (the cycles run plus the periods skipped, which have no row)."""
     # ρ(e) over cycles 200…999 by their index k (a skipped cycle has no sample and is left out).
     window = [r for r in rows if 200 <= r["k"] < 1000]
     rho = sum(abs(r["r_m"] - r["y_m"]) for r in window) / len(window) if rows and rows[-1]["k"] >= 999 and window else None
@@ -110,7 +113,8 @@ def summarize(rows: list[dict], period_s: float, deadline_misses: int, overruns:
         "period_s": period_s,
         "deadline_misses": deadline_misses,
         "overruns": overruns,
-        "deadline_miss_fraction": deadline_misses / max(1, len(rows)),
+        "skipped_periods": skipped_periods,
+        "deadline_miss_fraction": deadline_misses / max(1, len(rows) + skipped_periods),
         "zeroed_cycles": sum(1 for r in rows if r["zeroed"]),
         "zeroed_by_reason": {},
         "rho": rho,

@@ -99,6 +99,7 @@ class PlantLoop:
         self.latched = False
         self.deadline_misses = 0
         self.overruns = 0
+        self.skipped_periods = 0
         self._backoff = self.backoff0
         self._next_connect = 0.0
         self._stop = False
@@ -381,6 +382,7 @@ class PlantLoop:
                     self._write(0.0, {"t": None})
                     self.overruns += 1
                     next_k = int(math.floor((end - t_start) / self.Ts)) + 1
+                    self.skipped_periods += next_k - k - 1
                     self.deadline_misses += next_k - k - 1
                     # The pre-evaluation was for a skipped cycle: redo it in the time left
                     # before the next deadline (if that is too short, the next cycle is zeroed).
@@ -396,7 +398,7 @@ class PlantLoop:
                 realtime.unfreeze_gc(rt["gc_freeze"])
                 self.client.close()
         rows = self.cyclelog.rows if self.cyclelog is not None else []
-        return summarize(rows, self.Ts, self.deadline_misses, self.overruns,
+        return summarize(rows, self.Ts, self.deadline_misses, self.overruns, skipped_periods=self.skipped_periods, extra=
                          {"realtime_refused": refused, "key_bits": self.crypto.pk.bits, "controller": self.design.kind})
 
 

@@ -287,6 +287,7 @@ def test_an_overrun_writes_zero_at_once_and_counts_every_skipped_period(tmp_path
     after = ks[ks.index(40) + 1]
     assert after - 40 - 1 >= 3 and metrics.skipped == after - 40 - 1  # the swallowed periods have no row ...
     assert summary["overruns"] >= 1 and summary["deadline_misses"] >= after - 40 - 1  # ... and each is a miss
+    assert summary["skipped_periods"] >= after - 40 - 1
     # cycle 40 (the 41st read) wrote its current, then 0 A came before the next cycle's read
     during = [a for n, a in RecordingDriver.writes if n == 41]
     assert during[0] != 0.0 and during[-1] == 0.0

@@ -155,7 +155,7 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
         if summary is None:  # a failed run still leaves what it recorded
             rows = cyclelog.rows if cyclelog is not None else []
             summary = summarize(rows, cfg["controller"]["Ts"], loop.deadline_misses if loop else 0, loop.overruns if loop else 0,
-                                {"failed": True})
+                                skipped_periods=loop.skipped_periods if loop else 0, extra={"failed": True})
         summary["controller_exit_code"] = rc
         summary["config"] = cfg.get("_source")
         write_summary(out / "summary.json", summary)
