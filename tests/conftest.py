@@ -6,7 +6,7 @@ import subprocess
 
 import pytest
 
-from khe_stage.daemon import khe_textbook
+from khe_stage.daemon.khe import textbook as khe_textbook
 
 
 @pytest.fixture(scope="session")

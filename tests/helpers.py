@@ -5,7 +5,8 @@ from pathlib import Path
 
 import yaml
 
-from khe_stage.daemon import config, keyfiles
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.khe import keyfiles
 from khe_stage.tools.run_cmd import ControllerProcess, controller_config, encrypt_phi
 
 REPO = Path(__file__).resolve().parents[1]

@@ -4,10 +4,11 @@ import random
 import pytest
 
 from helpers import rows_of, start_controller, write_config
-from khe_stage.daemon import config, encrypted_product as ep
-from khe_stage.daemon.design import PAPER_PHI
-from khe_stage.daemon.keyfiles import load_public_key
-from khe_stage.daemon.plant_service import make_plant_loop
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.encrypted import matrix as ep
+from khe_stage.daemon.control.design import PAPER_PHI
+from khe_stage.daemon.khe.keyfiles import load_public_key
+from khe_stage.daemon.plant.service import make_plant_loop
 from khe_stage.tools.attack import send
 from khe_stage.tools.mitm import Mitm
 
@@ -174,7 +175,7 @@ def test_replay_and_substitution_pass_khe_but_not_the_consistency_check(tmp_path
 
 
 def test_attack_free_soak_has_no_false_detection(keyset):
-    from khe_stage.daemon import simulate
+    from khe_stage.daemon.control import simulate
 
     cfg = config.load(write_config.__globals__["CONFIG"] / "sim-dob-pid.yaml")
     cfg["reference"]["duration_s"] = 30.0

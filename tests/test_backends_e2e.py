@@ -1,7 +1,7 @@
 """The same loop, unchanged, on the PEX back end (stub library) and the CAN back end (virtual bus)."""
 from helpers import rows_of, start_controller, write_config
-from khe_stage.daemon import config
-from khe_stage.daemon.plant_service import make_plant_loop
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.plant.service import make_plant_loop
 
 
 def run(cfg_path, tmp_path, seconds):

@@ -4,7 +4,7 @@ import time
 
 import pytest
 
-from khe_stage.daemon import config
+from khe_stage.daemon.ops import config
 from khe_stage.drivers import DriverError, create
 from khe_stage.drivers.can_drive import state_of
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from khe_stage.daemon import config
+from khe_stage.daemon.ops import config
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,5 +1,5 @@
 """The run summary's counts and quantiles, from known rows."""
-from khe_stage.daemon.cyclelog import detection_episodes, summarize
+from khe_stage.daemon.ops.cyclelog import detection_episodes, summarize
 
 
 def _row(k, jitter=0.1, zeroed=False, fault="", bottoms=""):

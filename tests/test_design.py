@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from khe_stage.daemon import analysis, config, design
+from khe_stage.daemon.control import analysis
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.control import design
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 

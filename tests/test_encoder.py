@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from khe_stage.daemon import encoder as E
+from khe_stage.daemon.encrypted import encoder as E
 
 
 @pytest.mark.parametrize(

@@ -4,9 +4,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from khe_stage.daemon import encrypted_product as ep
-from khe_stage.daemon import khe_textbook as T
-from khe_stage.daemon.design import PAPER_PHI
+from khe_stage.daemon.encrypted import engines
+from khe_stage.daemon.encrypted import matrix as ep
+from khe_stage.daemon.khe import textbook as T
+from khe_stage.daemon.control.design import PAPER_PHI
 
 GP, GX = 10**15, 10**16
 
@@ -19,8 +20,8 @@ def paper_setup(keyset):
 
 
 def run_fast(pk, skd, skh, enc_phi, xi, rows=None):
-    plant = ep.PlantCrypto(pk, skd, GP, GX, len(xi))
-    engine = ep.ControllerEngine(pk, skh, enc_phi)
+    plant = engines.PlantCrypto(pk, skd, GP, GX, len(xi))
+    engine = engines.ControllerEngine(pk, skh, enc_phi)
     engine.refill()
     enc_xi = plant.encrypt_xi(xi)
     vxi = engine.verify_xi(enc_xi)
@@ -53,8 +54,8 @@ def test_random_phi_and_xi(keyset, phi, xi):
     pk, skd, skh = keyset
     ep.check_overflow(pk.q, phi, 10**8, 10**8, [10.0] * 3)  # this configuration cannot overflow
     enc_phi = ep.encrypt_matrix(pk, phi, 10**8)
-    plant = ep.PlantCrypto(pk, skd, 10**8, 10**8, 3)
-    engine = ep.ControllerEngine(pk, skh, enc_phi)
+    plant = engines.PlantCrypto(pk, skd, 10**8, 10**8, 3)
+    engine = engines.ControllerEngine(pk, skh, enc_phi)
     vxi = engine.verify_xi(plant.encrypt_xi(xi))
     res = plant.dec_plus({i: engine.evaluate_row(i, vxi) for i in range(len(phi))})
     exact = np.array(phi) @ np.array(xi)
@@ -78,8 +79,8 @@ def test_fast_and_textbook_decrypt_to_identical_values(paper_setup):
 def test_a_falsified_phi_component_is_named_by_eval(paper_setup, i, j, t):
     pk, skd, skh, enc_phi = paper_setup
     xi = [0.0] * 7
-    plant = ep.PlantCrypto(pk, skd, GP, GX, 7)
-    engine = ep.ControllerEngine(pk, skh, ep.EncryptedMatrix([list(r) for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
+    plant = engines.PlantCrypto(pk, skd, GP, GX, 7)
+    engine = engines.ControllerEngine(pk, skh, ep.EncryptedMatrix([list(r) for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
     engine.refill()
     engine.phi = [[list(pair) for pair in row] for row in engine.phi]
     c = engine.phi[i - 1][j - 1][t - 1]
@@ -96,8 +97,8 @@ def test_a_falsified_phi_component_is_named_by_eval(paper_setup, i, j, t):
 
 def test_restoring_the_component_restores_the_product(paper_setup):
     pk, skd, skh, enc_phi = paper_setup
-    engine = ep.ControllerEngine(pk, skh, ep.EncryptedMatrix([[list(p) for p in r] for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
-    plant = ep.PlantCrypto(pk, skd, GP, GX, 7)
+    engine = engines.ControllerEngine(pk, skh, ep.EncryptedMatrix([[list(p) for p in r] for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
+    plant = engines.PlantCrypto(pk, skd, GP, GX, 7)
     good = engine.phi[4][4][1]
     engine.phi[4][4][1] = good._replace(eps=good.eps * 9 % pk.p)
     vxi = engine.verify_xi(plant.encrypt_xi([0.1] * 7))
@@ -120,8 +121,8 @@ def test_a_falsified_psi_component_is_named_by_dec(paper_setup):
 
 def test_a_falsified_xi_component_fails_every_product_it_enters(paper_setup):
     pk, skd, skh, enc_phi = paper_setup
-    plant = ep.PlantCrypto(pk, skd, GP, GX, 7)
-    engine = ep.ControllerEngine(pk, skh, enc_phi)
+    plant = engines.PlantCrypto(pk, skd, GP, GX, 7)
+    engine = engines.ControllerEngine(pk, skh, enc_phi)
     enc_xi = plant.encrypt_xi([0.02] * 7)
     c = enc_xi[6][1]
     enc_xi[6] = (enc_xi[6][0], c._replace(eps=c.eps * 4 % pk.p))
@@ -153,8 +154,8 @@ def test_overflow_bound_is_tight(keyset):
         except ep.OverflowRisk:
             break
     enc_phi = ep.encrypt_matrix(pk, phi, gp)
-    plant = ep.PlantCrypto(pk, skd, gp, gx, 1)
-    engine = ep.ControllerEngine(pk, skh, enc_phi)
+    plant = engines.PlantCrypto(pk, skd, gp, gx, 1)
+    engine = engines.ControllerEngine(pk, skh, enc_phi)
     ok = plant.dec_plus({0: engine.evaluate_row(0, engine.verify_xi(plant.encrypt_xi([b])))})
     assert ok.values[0] == pytest.approx(3.0 * b)
     too_big = pk.q / (30 * 10) * 1.5  # z(Φ)·z(ξ) = 30 · 10·x > q
@@ -179,11 +180,11 @@ def test_refill_finishes_while_a_component_is_falsified(paper_setup):
     # The controller refills in idle time until refill() says it is done; a falsified component
     # (nothing to prepare) must not keep it busy forever.
     pk, skd, skh, enc_phi = paper_setup
-    engine = ep.ControllerEngine(pk, skh, ep.EncryptedMatrix([[list(p) for p in r] for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
+    engine = engines.ControllerEngine(pk, skh, ep.EncryptedMatrix([[list(p) for p in r] for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
     assert engine.refill()
     c = engine.phi[4][4][1]
     engine.phi[4][4][1] = c._replace(eps=c.eps * 4 % pk.p)
-    engine.evaluate_row(4, engine.verify_xi(ep.PlantCrypto(pk, skd, GP, GX, 7).encrypt_xi([0.1] * 7)))
+    engine.evaluate_row(4, engine.verify_xi(engines.PlantCrypto(pk, skd, GP, GX, 7).encrypt_xi([0.1] * 7)))
     calls = 0
     while not engine.refill(budget=4):
         calls += 1

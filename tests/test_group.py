@@ -1,7 +1,7 @@
 import gmpy2
 import pytest
 
-from khe_stage.daemon import group
+from khe_stage.daemon.khe import group
 
 
 @pytest.mark.parametrize("bits", [16, 40, 64, 120, 200])

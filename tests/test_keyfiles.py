@@ -6,8 +6,8 @@ import sys
 
 import pytest
 
-from khe_stage.daemon import keyfiles
-from khe_stage.daemon.khe_types import DecryptionKey
+from khe_stage.daemon.khe import keyfiles
+from khe_stage.daemon.khe.types import DecryptionKey
 
 
 def mode(path):

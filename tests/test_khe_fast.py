@@ -6,9 +6,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from khe_stage.daemon import khe_textbook as T
-from khe_stage.daemon.khe_fast import FastKHE
-from khe_stage.daemon.khe_types import BOTTOM, Ciphertext, f_hash, gamma_hash
+from khe_stage.daemon.khe import textbook as T
+from khe_stage.daemon.khe.fast import FastKHE
+from khe_stage.daemon.khe.types import BOTTOM, Ciphertext, f_hash, gamma_hash
 
 omegas = st.integers(min_value=0, max_value=2**130)
 

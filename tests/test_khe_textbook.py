@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from khe_stage.daemon import khe_textbook as T
-from khe_stage.daemon.khe_types import BOTTOM, Ciphertext
+from khe_stage.daemon.khe import textbook as T
+from khe_stage.daemon.khe.types import BOTTOM, Ciphertext
 
 
 def element(pk, k):

@@ -12,10 +12,11 @@ import time
 import pytest
 
 from helpers import rows_of, start_controller, write_config
-from khe_stage.daemon import config, protocol
-from khe_stage.daemon.encrypted_product import PlantCrypto
-from khe_stage.daemon.keyfiles import load_decryption_key, load_public_key
-from khe_stage.daemon.plant_service import make_plant_loop
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.net import protocol
+from khe_stage.daemon.encrypted.engines import PlantCrypto
+from khe_stage.daemon.khe.keyfiles import load_decryption_key, load_public_key
+from khe_stage.daemon.plant.service import make_plant_loop
 from khe_stage.tools.mitm import Mitm
 
 
@@ -224,7 +225,7 @@ def test_driver_errors_give_zero_current_and_are_recorded(tmp_path, keyset):
 
 
 def test_a_failing_run_still_leaves_its_log_and_summary(tmp_path, monkeypatch):
-    from khe_stage.daemon import plant_loop
+    from khe_stage.daemon.plant import loop as plant_loop
     from khe_stage.tools import run_cmd
 
     real_cycle = plant_loop.PlantLoop.cycle

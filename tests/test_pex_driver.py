@@ -3,7 +3,7 @@ import os
 
 import pytest
 
-from khe_stage.daemon import config
+from khe_stage.daemon.ops import config
 from khe_stage.drivers import DriverError, create
 from khe_stage.drivers.pex import PexDriver
 

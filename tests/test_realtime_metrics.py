@@ -5,8 +5,8 @@ import os
 import pytest
 from prometheus_client import generate_latest
 
-from khe_stage.daemon import realtime
-from khe_stage.daemon.metrics import ControllerMetrics, DaemonMetrics
+from khe_stage.daemon.ops import realtime
+from khe_stage.daemon.ops.metrics import ControllerMetrics, DaemonMetrics
 
 BASE = {"required": False, "priority": 0, "cpus": [], "mlockall": False, "gc_freeze": True}
 

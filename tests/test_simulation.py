@@ -4,7 +4,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from khe_stage.daemon import config, reference, simulate
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.control import reference
+from khe_stage.daemon.control import simulate
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 

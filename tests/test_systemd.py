@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 
 from helpers import write_config
-from khe_stage.daemon.sdnotify import Notifier
+from khe_stage.daemon.ops.notify import Notifier
 from khe_stage.tools.run_cmd import controller_config
-from khe_stage.daemon import config
+from khe_stage.daemon.ops import config
 
 REPO = Path(__file__).resolve().parents[1]
 UNITS = sorted((REPO / "systemd").glob("*.service"))

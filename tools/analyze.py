@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import json
 
-from ..daemon import analysis, config, design
-from ..daemon.errors import UserError
+from khe_stage.daemon.control import analysis
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.control import design
+from khe_stage.daemon.errors import UserError
 
 
 def add_arguments(p) -> None:

@@ -26,9 +26,11 @@ import socket
 import threading
 from pathlib import Path
 
-from ..daemon import config, encoder, khe_textbook
-from ..daemon.errors import UserError
-from ..daemon.plant_loop import cycle_of_seq
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.encrypted import encoder
+from khe_stage.daemon.khe import textbook as khe_textbook
+from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.plant.loop import cycle_of_seq
 
 log = logging.getLogger("khe_stage.attack")
 

@@ -30,11 +30,12 @@ import time
 
 from gmpy2 import mpz
 
-from ..daemon import encrypted_product as ep
-from ..daemon import khe_textbook
-from ..daemon.design import PAPER_PHI
-from ..daemon.errors import UserError
-from ..daemon.khe_types import DecryptionKey, PublicKey
+from khe_stage.daemon.encrypted import engines
+from khe_stage.daemon.encrypted import matrix as ep
+from khe_stage.daemon.khe import textbook as khe_textbook
+from khe_stage.daemon.control.design import PAPER_PHI
+from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.khe.types import DecryptionKey, PublicKey
 
 GAMMA_PHI, GAMMA_XI = 10**15, 10**16
 PHASES = ("enc_ms", "eval_ms", "dec_ms", "total_ms")
@@ -64,7 +65,7 @@ def _textbook_trial(pk, skd, skh, enc_phi, xi, gamma_xi, gamma_psi):
     return {"enc_ms": t1 - t0, "eval_ms": t2 - t1, "dec_ms": t3 - t2}, res
 
 
-def _optimized_trial(plant: ep.PlantCrypto, engine: ep.ControllerEngine, xi):
+def _optimized_trial(plant: engines.PlantCrypto, engine: engines.ControllerEngine, xi):
     t0 = time.perf_counter()
     enc_xi = plant.encrypt_xi(xi)
     t1 = time.perf_counter()
@@ -108,9 +109,9 @@ def bench_bits(bits: int, trials: int, progress=None) -> dict:
     enc_phi = ep.encrypt_matrix(pk, PAPER_PHI, gamma_phi)
     pkm, skdm, skhm = _as_mpz(pk, skd)
     enc_phi_m = [[tuple(type(c)(*(mpz(v) for v in c[:4]), c[4]) for c in pair) for pair in row] for row in enc_phi.cts]
-    plant = ep.PlantCrypto(pk, skd, gamma_phi, gamma_xi, 7)
-    plant_no_alpha = ep.PlantCrypto(pk, dataclasses.replace(skd, alpha=None), gamma_phi, gamma_xi, 7)
-    engine = ep.ControllerEngine(pk, skh, enc_phi)
+    plant = engines.PlantCrypto(pk, skd, gamma_phi, gamma_xi, 7)
+    plant_no_alpha = engines.PlantCrypto(pk, dataclasses.replace(skd, alpha=None), gamma_phi, gamma_xi, 7)
+    engine = engines.ControllerEngine(pk, skh, enc_phi)
     for p in (plant, plant_no_alpha, engine):
         p.refill()
     gamma_psi = gamma_phi * gamma_xi

@@ -15,8 +15,8 @@ import urllib.request
 
 from prometheus_client import start_http_server
 
-from ..daemon import realtime
-from ..daemon.metrics import DaemonMetrics
+from khe_stage.daemon.ops import realtime
+from khe_stage.daemon.ops.metrics import DaemonMetrics
 
 ROW = {"k": 1, "t_s": 0.01, "r_m": 0.05, "y_m": 0.049, "e_m": 0.001, "u_a": 0.3, "dhat_a": 0.02, "cycle_ms": 5.0,
        "latency_ms": 0.8, "enc_ms": 0.08, "wait_u_ms": 0.5, "dec_ms": 0.5, "pre_ms": 4.0, "zeroed": False, "fault": "", "bottoms": ""}

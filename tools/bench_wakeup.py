@@ -20,7 +20,7 @@ import os
 import socket
 import time
 
-from ..daemon.realtime import sleep_until
+from khe_stage.daemon.ops.realtime import sleep_until
 
 SPIN_MARGIN_S = 0.0005
 

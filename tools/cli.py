@@ -7,7 +7,9 @@ import sys
 
 
 def _keygen(args) -> int:
-    from ..daemon import group, keyfiles, khe_textbook
+    from khe_stage.daemon.khe import group
+    from khe_stage.daemon.khe import keyfiles
+    from khe_stage.daemon.khe import textbook as khe_textbook
 
     p = group.published_safe_prime(args.group) if args.group else None
     pk, skd, skh = khe_textbook.gen(bits=args.bits, p=p)
@@ -19,7 +21,9 @@ def _keygen(args) -> int:
 
 
 def _encrypt_phi(args) -> int:
-    from ..daemon import config, encrypted_product, keyfiles
+    from khe_stage.daemon.ops import config
+    from khe_stage.daemon.encrypted import matrix as encrypted_product
+    from khe_stage.daemon.khe import keyfiles
 
     cfg = config.load(args.config)
     pk = keyfiles.load_public_key(cfg["keys"]["public"])
@@ -88,7 +92,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         return 130
     except Exception as exc:  # a clear one-line error for the operator; the traceback with -v
-        from ..daemon.errors import UserError
+        from khe_stage.daemon.errors import UserError
 
         if isinstance(exc, UserError) and not args.verbose:
             print(f"khe-stage {args.command}: {exc}", file=sys.stderr)

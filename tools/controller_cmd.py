@@ -1,9 +1,9 @@
 """`khe-stage controller`: the controller process (Enc(Φ̄), pk and sk_h; never sk_d)."""
 from __future__ import annotations
 
-from ..daemon import config
-from ..daemon.controller_server import ControllerServer
-from ..daemon.sdnotify import Notifier
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.controller.server import ControllerServer
+from khe_stage.daemon.ops.notify import Notifier
 
 
 def add_arguments(p) -> None:
@@ -16,7 +16,7 @@ def main(args) -> int:
     notifier = Notifier()
     metrics = None
     if cfg["metrics"]["enabled"]:
-        from ..daemon.metrics import ControllerMetrics
+        from khe_stage.daemon.ops.metrics import ControllerMetrics
 
         metrics = ControllerMetrics.serve(cfg)
     server = ControllerServer(cfg, metrics=metrics, notifier=notifier)

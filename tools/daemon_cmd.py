@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import logging
 
-from ..daemon import config
-from ..daemon.cyclelog import write_summary
-from ..daemon.plant_service import make_plant_loop
-from ..daemon.sdnotify import Notifier
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.ops.cyclelog import write_summary
+from khe_stage.daemon.plant.service import make_plant_loop
+from khe_stage.daemon.ops.notify import Notifier
 
 log = logging.getLogger("khe_stage.daemon")
 
@@ -39,8 +39,8 @@ def main(args) -> int:
     notifier = Notifier()
     metrics = None
     if cfg["metrics"]["enabled"]:
-        from ..daemon.keyfiles import load_public_key
-        from ..daemon.metrics import DaemonMetrics
+        from khe_stage.daemon.khe.keyfiles import load_public_key
+        from khe_stage.daemon.ops.metrics import DaemonMetrics
 
         metrics = DaemonMetrics.serve(cfg, key_bits=load_public_key(cfg["keys"]["public"]).bits)
     loop, cyclelog = make_plant_loop(cfg, cfg["daemon"]["log_csv"], metrics=metrics, notifier=notifier)

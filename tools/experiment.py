@@ -21,8 +21,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..daemon import config
-from ..daemon.errors import UserError
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.errors import UserError
 from .run_cmd import run
 
 PAPER = {"rho_dob_pid": 2.669e-3, "rho_pid": 3.737e-3, "detection_t_s": 5.00,

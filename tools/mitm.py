@@ -23,9 +23,9 @@ import socket
 import threading
 import time
 
-from ..daemon import protocol
-from ..daemon.controller_server import listen, parse_address
-from ..daemon.plant_loop import cycle_of_seq
+from khe_stage.daemon.net import protocol
+from khe_stage.daemon.net import address
+from khe_stage.daemon.plant.loop import cycle_of_seq
 
 log = logging.getLogger("khe_stage.mitm")
 
@@ -76,7 +76,8 @@ class Mitm:
             if r["kind"] == "xi_eps":
                 enc_xi[q][t] = c._replace(eps=c.eps * r["lam"] % self.pk.p)
             else:
-                from ..daemon import encoder, khe_textbook
+                from khe_stage.daemon.encrypted import encoder
+                from khe_stage.daemon.khe import textbook as khe_textbook
 
                 m = encoder.ecd(r["value"], encoder.as_gain(r["gamma_xi"]), self.pk.p)[t]
                 enc_xi[q][t] = khe_textbook.enc(self.pk, m)
@@ -119,7 +120,7 @@ class Mitm:
 
     # ---- plumbing -----------------------------------------------------------------------------
     def start(self) -> "Mitm":
-        self._srv = listen(self.listen_address)
+        self._srv = address.listen(self.listen_address)
         self._srv.settimeout(0.2)
         threading.Thread(target=self._accept, daemon=True, name="mitm").start()
         return self
@@ -133,10 +134,9 @@ class Mitm:
                 plant, _ = self._srv.accept()
             except socket.timeout:
                 continue
-            kind, where = parse_address(self.upstream)
-            up = socket.socket(socket.AF_UNIX if kind == "unix" else socket.AF_INET, socket.SOCK_STREAM)
             try:
-                up.connect(where)
+                up = address.connect(self.upstream, 2.0)
+                up.settimeout(None)
             except OSError:
                 plant.close()
                 continue
@@ -208,7 +208,8 @@ def add_arguments(p) -> None:
 def main(args) -> int:
     import json as _json
 
-    from ..daemon import config as _config, keyfiles
+    from khe_stage.daemon.ops import config as _config
+    from khe_stage.daemon.khe import keyfiles
 
     cfg = _config.load(args.config)
     design = _config.controller_design(cfg)

@@ -23,10 +23,13 @@ from pathlib import Path
 
 import yaml
 
-from ..daemon import config, encrypted_product, keyfiles, khe_textbook
-from ..daemon.cyclelog import summarize, write_summary
-from ..daemon.errors import UserError
-from ..daemon.plant_service import make_plant_loop
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.encrypted import matrix as encrypted_product
+from khe_stage.daemon.khe import keyfiles
+from khe_stage.daemon.khe import textbook as khe_textbook
+from khe_stage.daemon.ops.cyclelog import summarize, write_summary
+from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.plant.service import make_plant_loop
 
 log = logging.getLogger("khe_stage.run")
 
@@ -142,7 +145,7 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
             schedule_attack(out / "attack.sock", attack, cfg["controller"]["Ts"])
         metrics = None
         if cfg["metrics"]["enabled"]:
-            from ..daemon.metrics import DaemonMetrics
+            from khe_stage.daemon.ops.metrics import DaemonMetrics
 
             metrics = DaemonMetrics.serve(cfg, key_bits=keyfiles.load_public_key(cfg["keys"]["public"]).bits)
         loop, cyclelog = make_plant_loop(cfg, out / "log.csv", metrics=metrics)

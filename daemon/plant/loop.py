@@ -43,10 +43,12 @@ import time
 
 import numpy as np
 
-from . import protocol, realtime
-from .cyclelog import CycleLog, summarize
-from .encrypted_product import DecPlusResult, PlantCrypto
-from .plant_client import ControllerClient, ControllerRefused, ControllerUnavailable, ReplyTimeout
+from khe_stage.daemon.net import protocol
+from khe_stage.daemon.ops import realtime
+from khe_stage.daemon.ops.cyclelog import CycleLog, summarize
+from khe_stage.daemon.encrypted.engines import PlantCrypto
+from khe_stage.daemon.encrypted.matrix import DecPlusResult
+from khe_stage.daemon.net.client import ControllerClient, ControllerRefused, ControllerUnavailable, ReplyTimeout
 
 log = logging.getLogger("khe_stage.daemon")
 
@@ -190,7 +192,7 @@ class PlantLoop:
     def _combine(self, pre: "Phase", main: "Phase", i: int):
         """ψ̌_i from the two phases' exact sums; None where either failed."""
         if self.ignore_detection and (pre.bottoms() or main.bottoms()):
-            from .khe_unchecked import dec_plus_unchecked
+            from khe_stage.tools.unchecked import dec_plus_unchecked
 
             a = dec_plus_unchecked(self.crypto, {i: pre.rows[i]}, _only_row(pre.forced, i))[i]
             b = dec_plus_unchecked(self.crypto, {i: main.rows[i]}, _only_row(main.forced, i))[i]

@@ -3,11 +3,13 @@ from __future__ import annotations
 
 import logging
 
-from . import config, encrypted_product, keyfiles
-from .cyclelog import CycleLog
-from .errors import UserError
-from .plant_loop import PlantLoop
-from .reference import Reference
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.encrypted import matrix as encrypted_product
+from khe_stage.daemon.khe import keyfiles
+from khe_stage.daemon.ops.cyclelog import CycleLog
+from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.plant.loop import PlantLoop
+from khe_stage.daemon.control.reference import Reference
 
 log = logging.getLogger("khe_stage.daemon")
 
@@ -24,7 +26,7 @@ def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, drive
     log.info("overflow check passed: the largest product uses %.3g of q", used)
     consistency = None
     if cfg["daemon"]["consistency_check"]:
-        from .consistency import ConsistencyCheck
+        from khe_stage.daemon.encrypted.consistency import ConsistencyCheck
 
         try:
             enc_phi = encrypted_product.EncryptedMatrix.load(keys["enc_phi"], pk)
@@ -32,7 +34,7 @@ def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, drive
             raise UserError(str(exc)) from None
         consistency = ConsistencyCheck(pk, skd, enc_phi, design.Phi.tolist())
     if driver is None:
-        from .. import drivers
+        from khe_stage import drivers
 
         driver = drivers.create(cfg["driver"])
     cyclelog = CycleLog(log_path) if log_path else None

@@ -17,8 +17,8 @@ import os
 import stat
 from pathlib import Path
 
-from .errors import UserError
-from .khe_types import DecryptionKey, HomomorphicKey, PublicKey
+from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.khe.types import DecryptionKey, HomomorphicKey, PublicKey
 
 FORMAT = "khe-stage/key/v1"
 PK_FILE, SKD_FILE, SKH_FILE = "pk.json", "skd.json", "skh.json"

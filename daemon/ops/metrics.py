@@ -103,7 +103,7 @@ class ControllerMetrics:
         self.bad = Counter("khe_stage_controller_bad_requests", "Requests refused", ["code"], registry=r)
         self.bottoms = Counter("khe_stage_controller_eval_bottoms", "Products for which Eval returned ⊥", ["component"], registry=r)
         Info("khe_stage_controller_build", "khe-stage version", registry=r).info({"version": VERSION})
-        from .protocol import E_KEYSET, E_MAGIC, E_MALFORMED, E_SEQUENCE, E_TOO_LARGE, E_TRUNCATED, E_TYPE
+        from khe_stage.daemon.net.protocol import E_KEYSET, E_MAGIC, E_MALFORMED, E_SEQUENCE, E_TOO_LARGE, E_TRUNCATED, E_TYPE
 
         for code in (E_MALFORMED, E_SEQUENCE, E_TYPE, E_KEYSET, E_MAGIC, E_TOO_LARGE, E_TRUNCATED):
             self.bad.labels(str(code))  # every code exists (at 0) from the start

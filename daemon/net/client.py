@@ -10,8 +10,7 @@ import select
 import socket
 import time
 
-from . import protocol
-from .controller_server import parse_address
+from khe_stage.daemon.net import address as net_address, protocol
 
 
 class ControllerUnavailable(ConnectionError):
@@ -50,13 +49,9 @@ class ControllerClient:
     def connect(self, deadline: float) -> None:
         """Connect and exchange HELLO before ``deadline`` (monotonic seconds), or raise."""
         self.close()
-        kind, where = parse_address(self.address)
-        s = socket.socket(socket.AF_UNIX if kind == "unix" else (socket.AF_INET6 if ":" in where[0] else socket.AF_INET), socket.SOCK_STREAM)
+        s = None
         try:
-            s.settimeout(max(1e-4, deadline - time.monotonic()))
-            s.connect(where)
-            if kind == "tcp":
-                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            s = net_address.connect(self.address, max(1e-4, deadline - time.monotonic()))
             s.setblocking(False)
             self.sock = s
             self._send(protocol.frame(protocol.HELLO, 0, self.hello.pack()))
@@ -65,7 +60,8 @@ class ControllerClient:
                 raise ControllerRefused(f"HELLO refused: {payload!r}")
         except (OSError, ReplyTimeout, ControllerRefused, protocol.ProtocolError) as exc:
             self.close()
-            s.close()
+            if s is not None:
+                s.close()
             raise ControllerUnavailable(f"cannot connect to {self.address}: {exc}") from None
 
     def _send(self, data: bytes) -> None:

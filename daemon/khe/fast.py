@@ -37,7 +37,7 @@ from typing import NamedTuple, Sequence
 import gmpy2
 from gmpy2 import mpz
 
-from .khe_types import BOTTOM, ETA_BYTES, F_DOMAIN, GAMMA_DOMAIN, Ciphertext, DecryptionKey, HomomorphicKey, PublicKey
+from khe_stage.daemon.khe.types import BOTTOM, ETA_BYTES, F_DOMAIN, GAMMA_DOMAIN, Ciphertext, DecryptionKey, HomomorphicKey, PublicKey
 
 _sha256 = __import__("hashlib").sha256
 

@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import config, encrypted_product, khe_textbook
-from .reference import Reference
+from khe_stage.daemon.encrypted import engines
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.encrypted import matrix as encrypted_product
+from khe_stage.daemon.khe import textbook as khe_textbook
+from khe_stage.daemon.control.reference import Reference
 
 
 class VirtualClock:
@@ -24,7 +27,7 @@ class VirtualClock:
 
 def simulate(cfg: dict, encrypted: bool = False, keyset=None, steps: int | None = None) -> dict:
     """Trajectories {t_s, r_m, y_m, u_a, dhat_a} of the configured loop on the simulated stage."""
-    from ..drivers.sim import SimDriver
+    from khe_stage.drivers.sim import SimDriver
 
     design = config.controller_design(cfg)
     Phi = design.Phi
@@ -37,8 +40,8 @@ def simulate(cfg: dict, encrypted: bool = False, keyset=None, steps: int | None 
         pk, skd, skh = keyset or khe_textbook.gen(cfg["keys"]["bits"])
         gp, gx = cfg["crypto"]["gamma_phi"], cfg["crypto"]["gamma_xi"]
         encrypted_product.check_overflow(pk.q, Phi.tolist(), gp, gx, config.xi_bounds(cfg))
-        plant = encrypted_product.PlantCrypto(pk, skd, gp, gx, Phi.shape[1])
-        engine = encrypted_product.ControllerEngine(pk, skh, encrypted_product.encrypt_matrix(pk, Phi.tolist(), gp))
+        plant = engines.PlantCrypto(pk, skd, gp, gx, Phi.shape[1])
+        engine = engines.ControllerEngine(pk, skh, encrypted_product.encrypt_matrix(pk, Phi.tolist(), gp))
     x = np.zeros(design.n_state)
     out = {"t_s": [], "r_m": [], "y_m": [], "u_a": [], "dhat_a": []}
     with drv:

@@ -11,9 +11,9 @@ is the correctly rounded value of Σ_j Φ̄_ij ξ̄_j / (γΦ γξ).
 
 Components are named (i, j, θ), 1-based as in the paper (Φ_61 is row 6, column 1).
 
-Two implementations with one meaning: the `*_textbook` functions call `khe_textbook` directly
-and are the oracle; `ControllerEngine` (controller side, sk_h only) and `PlantCrypto` (plant
-side, sk_d) use `khe_fast` and are what the loop runs.  Tests prove them equal.
+Two implementations with one meaning: the `*_textbook` functions here call `khe.textbook`
+directly and are the oracle; `encrypted.engines` (`ControllerEngine`, controller side, sk_h only;
+`PlantCrypto`, plant side, sk_d) uses `khe.fast` and is what the loop runs.  Tests prove them equal.
 """
 from __future__ import annotations
 
@@ -23,10 +23,10 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Sequence
 
-from . import encoder, khe_textbook
-from .errors import UserError
-from .khe_fast import FastKHE, Prepared
-from .khe_types import BOTTOM, Ciphertext, DecryptionKey, HomomorphicKey, PublicKey
+from khe_stage.daemon.encrypted import encoder
+from khe_stage.daemon.khe import textbook as khe_textbook
+from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.khe.types import BOTTOM, Ciphertext, DecryptionKey, HomomorphicKey, PublicKey
 
 THETAS = (1, 2)
 
@@ -185,138 +185,6 @@ def dec_plus_textbook(pk: PublicKey, skd: DecryptionKey, enc_psi, gamma, rows=No
             where.append(tuple("eval" if c is BOTTOM else "dec" for c in pair))
         _sum_row(pk, g, plains, i, result, where)
     return result
-
-
-# ---- the controller's engine (sk_h, no sk_d) -------------------------------------------------
-class ControllerEngine:
-    """Evaluates Enc(Ψ̄) = Eval(Enc(Φ̄), Enc(ξ̄)) every period with the optimised path.
-
-    Holds Enc(Φ̄), pk and sk_h only.  Each Enc(Φ̄) component is verified once and re-verified
-    only when its bytes change (so a falsified component is caught on the first Eval after the
-    change); the randomizers and the Φ-side multiplications of the next period are prepared by
-    `refill()` in idle time.
-    """
-
-    def __init__(self, pk: PublicKey, skh: HomomorphicKey, enc_phi: EncryptedMatrix):
-        if enc_phi.fingerprint != pk.fingerprint():
-            raise ValueError("Enc(Φ̄) was made under another key set")
-        self.khe = FastKHE(pk, skh=skh)
-        self.phi = enc_phi.cts  # mutable on purpose: the attack test interface writes here
-        self.m, self.n = enc_phi.shape
-        self._verified = [[[None, None] for _ in range(self.n)] for _ in range(self.m)]
-        self._prepared: list = [[[None, None] for _ in range(self.n)] for _ in range(self.m)]
-
-    def verified_phi(self, i: int, j: int, t: int):
-        """Verified(Enc(Φ̄_ij^θ)) or ⊥, re-verifying only if the component's bytes changed."""
-        cur = self.phi[i][j][t]
-        v = self._verified[i][j][t]
-        if v is None or v[0] is not cur and v[0] != cur:
-            v = (cur, self.khe.verify(cur))
-            self._verified[i][j][t] = v
-        return v[1]
-
-    def refill(self, budget: int | None = None) -> bool:
-        """Offline: a prepared (randomized, Φ-folded) Eval for every component lacking one, or
-        for at most ``budget`` of them.  Returns True when nothing is left to prepare."""
-        todo = []
-        for i in range(self.m):
-            for j in range(self.n):
-                for t in range(2):
-                    if self._prepared[i][j][t] is None:
-                        vp = self.verified_phi(i, j, t)
-                        if vp is BOTTOM:
-                            continue  # a falsified component has nothing to prepare (and must not spin)
-                        todo.append((i, j, t, vp))
-        finished = budget is None or len(todo) <= budget
-        if not finished:
-            todo = todo[: max(0, budget)]
-        for (i, j, t, vp), rnd in zip(todo, self.khe.randomizers(len(todo))):
-            self._prepared[i][j][t] = self.khe.prepare(vp, rnd)
-        return finished
-
-    def verify_xi(self, enc_xi) -> list:
-        """Verified(Enc(ξ̄_j^θ)) or ⊥ for each given pair: once per request, whatever the number of rows."""
-        flat = self.khe.verify_many([c for pair in enc_xi for c in pair])
-        return [flat[2 * q : 2 * q + 2] for q in range(len(enc_xi))]
-
-    def evaluate_row(self, i: int, vxi, cols=None) -> list:
-        """[(Enc(Ψ̄_ij^1), Enc(Ψ̄_ij^2)) or ⊥ each] for row i (0-based) and the columns ``cols``
-        (default: all), given verified ξ̄ for those columns in that order."""
-        out = []
-        for q, j in enumerate(range(self.n) if cols is None else cols):
-            pair = []
-            for t in range(2):
-                vx = vxi[q][t]
-                vp = self.verified_phi(i, j, t)
-                if vx is BOTTOM or vp is BOTTOM:
-                    pair.append(BOTTOM)
-                    continue
-                prep: Prepared | None = self._prepared[i][j][t]
-                self._prepared[i][j][t] = None  # a randomizer is used once
-                if prep is None or prep.source is not vp.c:
-                    prep = self.khe.prepare(vp, self.khe.randomizers(1)[0])
-                pair.append(self.khe.eval_prepared(prep, vx))
-            out.append(tuple(pair))
-        return out
-
-
-# ---- the plant's side (sk_d) -----------------------------------------------------------------
-class PlantCrypto:
-    """Enc(ξ̄) and Dec+ for the plant, with Enc's randomizers precomputed in idle time."""
-
-    def __init__(self, pk: PublicKey, skd: DecryptionKey, gamma_phi, gamma_xi, n_xi: int):
-        self.pk = pk
-        self.khe = FastKHE(pk, skd=skd)
-        self.gamma_xi = encoder.as_gain(gamma_xi)
-        self.gamma_psi = encoder.as_gain(gamma_phi) * self.gamma_xi
-        self.n_xi = n_xi
-        self._pool: list = []
-
-    def refill(self) -> None:
-        """Offline: randomizers for the next period's 2·n Enc."""
-        need = 2 * self.n_xi - len(self._pool)
-        if need > 0:
-            self._pool.extend(self.khe.randomizers(need))
-
-    def encrypt_xi(self, xi: Sequence[float]) -> list:
-        """[(Enc(ξ̄_j^1), Enc(ξ̄_j^2))] for the given ξ components (all of ξ, or a subset)."""
-        if len(self._pool) < 2 * len(xi):
-            self.refill()
-        out = []
-        self.last_plain = []  # ξ̄ as encoded, for the optional plant-side consistency check
-        for x in xi:
-            m1, m2 = encoder.ecd(float(x), self.gamma_xi, self.pk.p)
-            self.last_plain.append((m1, m2))
-            out.append((self.khe.enc(m1, self._pool.pop()), self.khe.enc(m2, self._pool.pop())))
-        return out
-
-    def value(self, acc: int) -> float:
-        """ψ̌ from an exact accumulator Σ (ζ/3)_L z: acc / (γΦ γξ), correctly rounded."""
-        return acc * self.gamma_psi.denominator / self.gamma_psi.numerator
-
-    def dec_plus(self, rows: dict, cols=None) -> DecPlusResult:
-        """Dec+ of {i: [(ct1, ct2) or ⊥ each, over the columns ``cols`` (default all)]}:
-        one batched Dec for all given rows.  Partial sums over column subsets add exactly
-        (`DecPlusResult.acc`)."""
-        flat = []
-        order = list(rows)
-        for i in order:
-            for pair in rows[i]:
-                for c in pair:
-                    flat.append(c)
-        plains = self.khe.dec_many([c if c is not BOTTOM else None for c in flat])
-        result = DecPlusResult()
-        k = 0
-        for i in order:
-            ps, where = [], []
-            for q, pair in enumerate(rows[i]):
-                j = q if cols is None else cols[q]
-                result.plains[(i, j, 0)], result.plains[(i, j, 1)] = plains[k], plains[k + 1]
-                ps.append((plains[k], plains[k + 1]))
-                where.append(tuple("eval" if c is BOTTOM else "dec" for c in pair))
-                k += 2
-            _sum_row(self.pk, self.gamma_psi, ps, i, result, where, cols)
-        return result
 
 
 def quantization_bound(Phi, xi, gamma_phi, gamma_xi) -> list[float]:

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 
 from gmpy2 import mpz
 
-from .khe_types import BOTTOM, Ciphertext
+from khe_stage.daemon.khe.types import BOTTOM, Ciphertext
 
 _from_bytes = mpz.from_bytes
 

@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import hmac
 
-from . import group
-from .khe_types import (
+from khe_stage.daemon.khe import group
+from khe_stage.daemon.khe.types import (
     BOTTOM,
     ETA_BYTES,
     Ciphertext,

@@ -12,9 +12,10 @@ mismatch is a fault like ⊥, localized to (i, j, θ).  Cost: one modular multip
 """
 from __future__ import annotations
 
-from . import encoder, khe_textbook
-from .errors import UserError
-from .khe_types import BOTTOM
+from khe_stage.daemon.encrypted import encoder
+from khe_stage.daemon.khe import textbook as khe_textbook
+from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.khe.types import BOTTOM
 
 
 class ConsistencyCheck:

@@ -12,7 +12,7 @@ import logging
 import os
 import time
 
-from .errors import UserError
+from khe_stage.daemon.errors import UserError
 
 log = logging.getLogger("khe_stage.realtime")
 MCL_CURRENT, MCL_FUTURE = 1, 2

@@ -20,10 +20,12 @@ import socket
 import time
 from pathlib import Path
 
-from . import keyfiles, protocol
-from .encrypted_product import ControllerEngine, EncryptedMatrix
-from .errors import UserError
-from .khe_types import BOTTOM
+from khe_stage.daemon.khe import keyfiles
+from khe_stage.daemon.net import address, protocol
+from khe_stage.daemon.encrypted.engines import ControllerEngine
+from khe_stage.daemon.encrypted.matrix import EncryptedMatrix
+from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.khe.types import BOTTOM
 
 log = logging.getLogger("khe_stage.controller")
 
@@ -32,37 +34,6 @@ log = logging.getLogger("khe_stage.controller")
 FRAME_COMPLETION_TIMEOUT_S = 1.0
 # Randomizers prepared between two looks at the socket (each costs ~6 exponentiations).
 REFILL_CHUNK = 4
-
-
-def parse_address(address: str):
-    """('unix', path) or ('tcp', (host, port)) from 'unix:PATH' / 'tcp:HOST:PORT'."""
-    kind, _, rest = address.partition(":")
-    if kind == "unix" and rest:
-        return "unix", rest
-    if kind == "tcp":
-        host, _, port = rest.rpartition(":")
-        if host and port.isdigit():
-            return "tcp", (host.strip("[]"), int(port))
-    raise UserError(f"bad address {address!r}: expected unix:PATH or tcp:HOST:PORT")
-
-
-def listen(address: str) -> socket.socket:
-    kind, where = parse_address(address)
-    if kind == "unix":
-        path = Path(where)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if path.exists() or path.is_symlink():
-            path.unlink()  # a stale socket from an earlier run
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.bind(str(path))
-        os.chmod(path, 0o660)
-    else:
-        family = socket.AF_INET6 if ":" in where[0] else socket.AF_INET
-        s = socket.socket(family, socket.SOCK_STREAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        s.bind(where)
-    s.listen(4)
-    return s
 
 
 class ControllerServer:
@@ -100,14 +71,14 @@ class ControllerServer:
     def serve_forever(self, ready=None) -> None:
         signal.signal(signal.SIGTERM, self.stop)
         signal.signal(signal.SIGINT, self.stop)
-        from . import realtime
+        from khe_stage.daemon.ops import realtime
 
         rt = self.cfg["controller_process"]["realtime"]
         realtime.apply(rt)
         realtime.bound_gil_handover()
         self.engine.refill()
         realtime.freeze_gc(rt["gc_freeze"])
-        srv = listen(self.address)
+        srv = address.listen(self.address)
         log.info("controller listening on %s (key set %s, %d-bit, Φ %dx%d)", self.address,
                  self.pk.fingerprint(), self.pk.bits, self.engine.m, self.engine.n)
         if ready:
@@ -130,9 +101,7 @@ class ControllerServer:
                     log.info("plant disconnected")
         finally:
             srv.close()
-            kind, where = parse_address(self.address)
-            if kind == "unix":
-                Path(where).unlink(missing_ok=True)
+            address.unlink(self.address)
             log.info("controller stopped after %d requests (%d errors)", self.requests, self.errors)
 
     def _send_error(self, conn, seq: int, code: int, msg: str) -> None:
@@ -146,7 +115,7 @@ class ControllerServer:
             pass
 
     def _serve(self, conn: socket.socket) -> None:
-        from . import realtime
+        from khe_stage.daemon.ops import realtime
 
         spin = realtime.spins(self.cfg["controller_process"]["realtime"])
         last_seq = -1
@@ -228,7 +197,7 @@ class ControllerServer:
 
     def _compute_anyway(self, out: dict, cols, enc_xi) -> dict:
         """EXPERIMENT ONLY (detection ignored): the products Eval refused, computed without checks."""
-        from .khe_unchecked import eval_unchecked
+        from khe_stage.tools.unchecked import eval_unchecked
 
         forced = {}
         for i, pairs in out.items():

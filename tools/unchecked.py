@@ -13,9 +13,9 @@ import secrets
 import gmpy2
 from gmpy2 import mpz
 
-from . import encoder
-from .khe_fast import FastKHE
-from .khe_types import BOTTOM, Ciphertext
+from khe_stage.daemon.encrypted import encoder
+from khe_stage.daemon.khe.fast import FastKHE
+from khe_stage.daemon.khe.types import BOTTOM, Ciphertext
 
 
 def eval_unchecked(khe: FastKHE, c1, c2) -> Ciphertext:

@@ -16,8 +16,8 @@ from typing import Any
 
 import yaml
 
-from ..drivers.stage_model import StageParams
-from .errors import UserError
+from khe_stage.drivers.stage_model import StageParams
+from khe_stage.daemon.errors import UserError
 
 _SP = StageParams()  # the simulated stage's defaults live with the model
 
@@ -401,7 +401,7 @@ def xi_bounds(cfg: dict) -> list[float]:
 
 def controller_design(cfg: dict):
     """The ControllerDesign of a validated config (one code path: design.build)."""
-    from . import design
+    from khe_stage.daemon.control import design
 
     c = cfg["controller"]
     return design.build(c["kind"], c["Ts"], cfg["plant"], c["gains"], c["observer"])

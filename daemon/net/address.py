@@ -1,0 +1,71 @@
+"""Controller addresses (`unix:PATH`, `tcp:HOST:PORT`) and the sockets behind them, in one place.
+
+Both ends and the attack proxy use these: the server `listen`s, the plant and the proxy `connect`.
+TCP sockets get TCP_NODELAY: a reply is several small frames, and Nagle's algorithm would hold
+each one back waiting for the ACK of the previous.
+"""
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+from khe_stage.daemon.errors import UserError
+
+
+def parse_address(address: str):
+    """('unix', path) or ('tcp', (host, port)) from 'unix:PATH' / 'tcp:HOST:PORT'."""
+    kind, _, rest = address.partition(":")
+    if kind == "unix" and rest:
+        return "unix", rest
+    if kind == "tcp":
+        host, _, port = rest.rpartition(":")
+        if host and port.isdigit():
+            return "tcp", (host.strip("[]"), int(port))
+    raise UserError(f"bad address {address!r}: expected unix:PATH or tcp:HOST:PORT")
+
+
+def _family(kind: str, where) -> int:
+    if kind == "unix":
+        return socket.AF_UNIX
+    return socket.AF_INET6 if ":" in where[0] else socket.AF_INET
+
+
+def listen(address: str, backlog: int = 4) -> socket.socket:
+    """A listening socket at ``address`` (a stale Unix socket file from an earlier run is replaced)."""
+    kind, where = parse_address(address)
+    s = socket.socket(_family(kind, where), socket.SOCK_STREAM)
+    if kind == "unix":
+        path = Path(where)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.exists() or path.is_symlink():
+            path.unlink()
+        s.bind(str(path))
+        os.chmod(path, 0o660)
+    else:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(where)
+    s.listen(backlog)
+    return s
+
+
+def connect(address: str, timeout_s: float) -> socket.socket:
+    """A connected stream socket to ``address`` (blocking, with ``timeout_s`` set); OSError if not."""
+    kind, where = parse_address(address)
+    s = socket.socket(_family(kind, where), socket.SOCK_STREAM)
+    try:
+        s.settimeout(timeout_s)
+        s.connect(where)
+        if kind == "tcp":
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    except OSError:
+        s.close()
+        raise
+    return s
+
+
+def unlink(address: str) -> None:
+    """Remove a Unix socket's file (nothing for TCP)."""
+    kind, where = parse_address(address)
+    if kind == "unix":
+        Path(where).unlink(missing_ok=True)
