@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import importlib
 
-from .base import Driver, DriverError
+from .base import Driver, DriverError, DriverFault
 
 _REGISTRY: dict = {
     "sim": "khe_stage.drivers.sim:SimDriver",
@@ -45,4 +45,4 @@ def create(cfg_driver: dict, **kwargs) -> Driver:
     return driver_class(cfg_driver["name"]).from_config(cfg_driver, **kwargs)
 
 
-__all__ = ["Driver", "DriverError", "create", "driver_class", "names", "register"]
+__all__ = ["Driver", "DriverError", "DriverFault", "create", "driver_class", "names", "register"]

@@ -4,7 +4,8 @@
     read_position_m() -> float  stage position, metres
     write_current_a(i)          current command, amperes (the amplifier's input)
     enable() / disable()        amplifier on / off (off means 0 A)
-    faults() -> list[str]       faults the back end knows of (empty when healthy)
+    faults() -> list[DriverFault]  faults the back end knows of (empty when healthy)
+    max_current_a               the command's limit, amperes (the loop saturates ǔ to it)
     close()                     0 A, then release; safe to call twice
 
 Every back end writes 0 A when it is opened, closed, disabled, and when an exception escapes from
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import logging
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
 
@@ -24,10 +26,23 @@ class DriverError(Exception):
     """A driver call failed; the message names the call and the code."""
 
 
+@dataclass(frozen=True)
+class DriverFault:
+    """A fault the back end reports while it still answers (an end stop, a drive's fault state,
+    an EMCY): ``what`` names it for people, ``code`` is the device's own code where it has one."""
+
+    what: str
+    code: int | None = None
+
+    def __str__(self) -> str:
+        return self.what if self.code is None else f"{self.what} (code 0x{self.code:04X})"
+
+
 class Driver(ABC):
     """Base class of stage back ends.  Subclasses implement the `_`-prefixed hooks."""
 
     name = "abstract"
+    max_current_a = float("inf")  # back ends set their configured limit
 
     def __init__(self):
         self._open = False
@@ -50,7 +65,7 @@ class Driver(ABC):
     def _enable_hw(self, on: bool) -> None:
         """Amplifier enable; back ends without an enable line need not override."""
 
-    def faults(self) -> list[str]:
+    def faults(self) -> list[DriverFault]:
         return []
 
     # ---- the fixed behaviour ------------------------------------------------------------------

@@ -25,7 +25,7 @@ import time
 
 import can
 
-from .base import Driver, DriverError
+from .base import Driver, DriverError, DriverFault
 from .scaling import EncoderScale, Unwrap32
 
 log = logging.getLogger("khe_stage.drivers.can")
@@ -51,6 +51,7 @@ class CanDriver(Driver):
     def __init__(self, section: dict, stage_params=None):
         super().__init__()
         self.s = section
+        self.max_current_a = section["max_current_amperes"]
         self.node = section["node_id"]
         self.encoder_scale = EncoderScale(section["counts_per_rev"], section["lead_m"], section["position_sign"])
         self.bus: can.BusABC | None = None
@@ -59,7 +60,7 @@ class CanDriver(Driver):
         self.controlword = CW_SHUTDOWN
         self.statusword = 0
         self._unwrap = Unwrap32()
-        self._emcy: list[str] = []
+        self._emcy: list[DriverFault] = []
 
     @classmethod
     def from_config(cls, cfg_driver: dict, **_) -> "CanDriver":
@@ -84,7 +85,7 @@ class CanDriver(Driver):
             if msg is None:
                 return None
             if msg.arbitration_id == 0x80 + self.node and msg.dlc:
-                self._emcy.append(f"EMCY 0x{int.from_bytes(msg.data[:2], 'little'):04X}")
+                self._emcy.append(DriverFault("EMCY", int.from_bytes(msg.data[:2], "little")))
                 continue
             if msg.arbitration_id == arbitration_id:
                 return msg
@@ -166,10 +167,10 @@ class CanDriver(Driver):
             raise DriverError("can: read_position_m on a closed driver")
         return self.encoder_scale.metres(self._unwrap.update(self._sync_and_read()))
 
-    def faults(self) -> list[str]:
+    def faults(self) -> list[DriverFault]:
         out = list(self._emcy)
         if state_of(self.statusword) == "fault":
-            out.append(f"drive fault (statusword 0x{self.statusword:04X})")
+            out.append(DriverFault("drive fault, statusword", self.statusword))
         return out
 
     def _close_hw(self) -> None:

@@ -58,7 +58,7 @@ class PexDriver(Driver):
             raise DriverError(f"pex: da_range {rng!r} is not bipolar; a current command needs ±V")
         self.current_scale = CurrentScale(section["amperes_per_volt"], RANGE_VOLTS[rng], section["da_bits"], section["current_polarity"])
         self.encoder_scale = EncoderScale(section["counts_per_rev"], section["lead_m"], section["position_sign"])
-        self.max_current = section["max_current_amperes"]
+        self.max_current = self.max_current_a = section["max_current_amperes"]
         self._unwrap = Unwrap32()
         self._da = self._pc = None
         self.zero_code = self.current_scale.code(0.0)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 
-from .base import Driver
+from .base import Driver, DriverFault
 from .scaling import CurrentScale, EncoderScale, Unwrap32
 from .stage_model import StageModel, StageParams
 
@@ -22,6 +22,7 @@ class SimDriver(Driver):
         super().__init__()
         self.params = params or StageParams()
         self.stage = StageModel(self.params)
+        self.max_current_a = self.params.max_current_amperes
         self.clock = clock
         self.current_scale = CurrentScale(self.params.amperes_per_volt, self.params.da_range_volts, self.params.da_bits)
         self.encoder_scale = EncoderScale(self.params.counts_per_rev, self.params.lead_m)
@@ -52,5 +53,5 @@ class SimDriver(Driver):
         self._sync()
         return self.encoder_scale.metres(self._unwrap.update(self.stage.counts() & 0xFFFFFFFF))
 
-    def faults(self) -> list[str]:
-        return ["end stop"] if self.stage.at_end_stop else []
+    def faults(self) -> list[DriverFault]:
+        return [DriverFault("end stop")] if self.stage.at_end_stop else []

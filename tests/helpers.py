@@ -25,6 +25,7 @@ def write_config(tmp: Path, base: str = "sim-dob-pid.yaml", keyset=None, **secti
     doc["controller_process"] = {"realtime": {}}
     for name, values in sections.items():
         doc[name] = {**(doc.get(name) or {}), **values} if isinstance(values, dict) else values
+    tmp.mkdir(parents=True, exist_ok=True)
     path = tmp / "config.yaml"
     path.write_text(yaml.safe_dump(doc))
     if keyset is not None and not (tmp / "keys/pk.json").exists():
@@ -44,3 +45,34 @@ def rows_of(path: Path) -> list[dict]:
     import csv
 
     return list(csv.DictReader(open(path)))
+
+
+def virtual_loop(tmp: Path, keyset, script=None, request_script=None, log=True, driver_class=None, **sections):
+    """A PlantLoop on the simulated stage in virtual time, its controller in-process (LocalLink).
+
+    Returns (loop, cyclelog, engine, clock).  Nothing here measures a duration: the clock moves
+    only at the loop's absolute-deadline sleeps and at missed replies (to their deadline)."""
+    from khe_stage.daemon.control.simulate import VirtualClock
+    from khe_stage.daemon.encrypted.engines import ControllerEngine
+    from khe_stage.daemon.encrypted.matrix import EncryptedMatrix
+    from khe_stage.daemon.net.local import LocalLink
+    from khe_stage.daemon.plant.service import make_plant_loop
+
+    cfg = config.load(write_config(tmp, keyset=keyset, **sections))
+    pk = keyfiles.load_public_key(cfg["keys"]["public"])
+    engine = ControllerEngine(pk, keyfiles.load_homomorphic_key(cfg["keys"]["homomorphic"], pk), EncryptedMatrix.load(cfg["keys"]["enc_phi"], pk))
+    clock = VirtualClock(1000.0)
+    link = LocalLink(engine, clock, script, request_script)
+    driver = driver_class.from_config(cfg["driver"], clock=clock) if driver_class else None
+    loop, cyclelog = make_plant_loop(cfg, tmp / "log.csv" if log else None, link=link, clock=clock, driver=driver)
+    return loop, cyclelog, engine, clock
+
+
+def run_virtual(loop, cyclelog, seconds: float) -> dict:
+    try:
+        with loop.driver:
+            summary = loop.run(seconds)
+    finally:
+        if cyclelog is not None:
+            cyclelog.close()
+    return summary

@@ -11,6 +11,7 @@ from khe_stage.daemon.khe.keyfiles import load_public_key
 from khe_stage.daemon.plant.service import make_plant_loop
 from khe_stage.tools.attack import send
 from khe_stage.tools.mitm import Mitm
+from khe_stage.tools.run_cmd import detection_policy
 
 HOLD = {"profile": "steps", "steps": [[0.0, 0.02]]}  # settle at 2 cm, then attack
 
@@ -27,7 +28,7 @@ def run(cfg_path, tmp_path, seconds, attack=None, mitm_rules=None, extra_cfg=Non
             addr = f"unix:{tmp_path / 'proxy.sock'}"
             proxy = Mitm(addr, cfg["transport"]["address"], mitm_rules, pk=load_public_key(cfg["keys"]["public"])).start()
             cfg["transport"]["address"] = addr
-        loop, log = make_plant_loop(cfg, tmp_path / "log.csv")
+        loop, log = make_plant_loop(cfg, tmp_path / "log.csv", detection=detection_policy(cfg))
         try:
             with loop.driver:
                 summary = loop.run(seconds)

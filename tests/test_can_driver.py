@@ -58,4 +58,4 @@ def test_fault_statusword_is_reported():
     with drv:
         drv.sim_node.state = "fault"
         drv.read_position_m()
-        assert any("drive fault" in f for f in drv.faults())
+        assert any("drive fault" in str(f) for f in drv.faults())

@@ -184,6 +184,13 @@ def plot(results: list[dict], path: str) -> None:
     fig.savefig(path, dpi=120)
 
 
+def add_arguments(p) -> None:
+    p.add_argument("--bits", default="120", help="a key length or a range start:stop:step (e.g. 40:200:20)")
+    p.add_argument("--trials", type=int, default=1000)
+    p.add_argument("--json", action="store_true", help="print one JSON object (a list for a range)")
+    p.add_argument("--plot", help="draw the four panels to this PNG file (needs matplotlib)")
+
+
 def main(args) -> int:
     bit_list = parse_bits(args.bits)
     progress = (lambda msg: print(msg, file=sys.stderr, flush=True)) if len(bit_list) > 1 or args.trials >= 200 else None

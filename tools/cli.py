@@ -1,101 +1,67 @@
-"""`khe-stage`: one command, one subcommand per job.  Each subcommand lives in its own module."""
+"""`khe-stage`: one command, one subcommand per job, each in a module of its own.
+
+Only the chosen subcommand's module is imported (a `khe-stage zero-output` run by systemd after a
+crash does not load the experiment's plotting code, nor the daemon the crypto of the benchmark).
+"""
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
 
-
-def _keygen(args) -> int:
-    from khe_stage.daemon.khe import group
-    from khe_stage.daemon.khe import keyfiles
-    from khe_stage.daemon.khe import textbook as khe_textbook
-
-    p = group.published_safe_prime(args.group) if args.group else None
-    pk, skd, skh = khe_textbook.gen(bits=args.bits, p=p)
-    paths = keyfiles.write_keys(args.out, pk, skd, skh, overwrite=args.force)
-    print(f"key set {pk.fingerprint()} ({pk.bits}-bit p)")
-    for name, path in paths.items():
-        print(f"  {name}: {path}")
-    return 0
-
-
-def _encrypt_phi(args) -> int:
-    from khe_stage.daemon.ops import config
-    from khe_stage.daemon.encrypted import matrix as encrypted_product
-    from khe_stage.daemon.khe import keyfiles
-
-    cfg = config.load(args.config)
-    pk = keyfiles.load_public_key(cfg["keys"]["public"])
-    design = config.controller_design(cfg)
-    enc = encrypted_product.encrypt_matrix(pk, design.Phi.tolist(), cfg["crypto"]["gamma_phi"])
-    enc.save(args.out)
-    print(f"Enc(Φ̄) {enc.shape[0]}x{enc.shape[1]} ({design.kind}) written to {args.out}")
-    return 0
+# name: (module in khe_stage.tools, function adding its arguments, function running it, help)
+COMMANDS = {
+    "keygen": ("keys_cmd", "add_keygen_arguments", "keygen", "generate pk, sk_d and sk_h as three files"),
+    "encrypt-phi": ("keys_cmd", "add_encrypt_phi_arguments", "encrypt_phi", "encrypt the configured controller's Φ with the public key"),
+    "run": ("run_cmd", "add_arguments", "main", "run one experiment: controller process + daemon, then log and summary"),
+    "daemon": ("daemon_cmd", "add_arguments", "main", "run the plant-side 10 ms daemon"),
+    "controller": ("controller_cmd", "add_arguments", "main", "run the controller process (Enc(Φ̄), pk, sk_h only)"),
+    "zero-output": ("daemon_cmd", "add_zero_output_arguments", "zero_output", "write 0 A through the configured driver and exit (systemd ExecStopPost)"),
+    "config-reference": ("keys_cmd", "add_config_reference_arguments", "config_reference", "print every config key with its unit and default (Markdown)"),
+    "analyze": ("analyze", "add_arguments", "main", "closed-loop analysis of a configured controller"),
+    "bench": ("bench", "add_arguments", "main", "time Enc / Eval / Dec+ for the paper's Φ (textbook vs optimized)"),
+    "bench-metrics": ("bench_metrics", "add_arguments", "main", "cost of the metric updates on the loop's thread, with and without a scraper"),
+    "bench-wakeup": ("bench_wakeup", "add_arguments", "main", "how late this machine wakes a blocked vs a spinning process (choice of realtime.wait)"),
+    "experiment": ("experiment", "add_arguments", "main", "the paper's experiments on the simulated stage, with figures and report.md"),
+    "attack": ("attack", "add_arguments", "main", "EXPERIMENT ONLY: falsify an Enc(Φ̄) component through the controller's attack interface"),
+    "mitm": ("mitm", "add_arguments", "main", "EXPERIMENT ONLY: man-in-the-middle proxy between daemon and controller"),
+}
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="khe-stage", description=__doc__)
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser("keygen", help="generate pk, sk_d and sk_h as three files")
-    p.add_argument("--bits", type=int, default=120, help="key length ℓ = bit length of p (default 120)")
-    p.add_argument("--group", help="use a published safe prime instead (rfc3526-1536, rfc3526-2048, rfc3526-3072)")
-    p.add_argument("--out", required=True, help="directory for pk.json, skd.json, skh.json")
-    p.add_argument("--force", action="store_true", help="overwrite existing key files")
-    p.set_defaults(func=_keygen)
-
-    p = sub.add_parser("encrypt-phi", help="encrypt the configured controller's Φ with the public key")
-    p.add_argument("--config", required=True)
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=_encrypt_phi)
-
-    p = sub.add_parser("zero-output", help="write 0 A through the configured driver and exit (systemd ExecStopPost)")
-    p.add_argument("--config", required=True)
-    p.set_defaults(func=lambda a: __import__("khe_stage.tools.daemon_cmd", fromlist=["zero_output"]).zero_output(a))
-
-    p = sub.add_parser("config-reference", help="print every config key with its unit and default (Markdown)")
-    p.set_defaults(func=lambda a: print(__import__("khe_stage.daemon.config", fromlist=["describe"]).describe()) or 0)
-
-    p = sub.add_parser("bench", help="time Enc / Eval / Dec+ for the paper's Φ (textbook vs optimized)")
-    p.add_argument("--bits", default="120", help="a key length or a range start:stop:step (e.g. 40:200:20)")
-    p.add_argument("--trials", type=int, default=1000)
-    p.add_argument("--json", action="store_true", help="print one JSON object (a list for a range)")
-    p.add_argument("--plot", help="draw the four panels to this PNG file (needs matplotlib)")
-    p.set_defaults(func=lambda a: __import__("khe_stage.tools.bench", fromlist=["main"]).main(a))
-
-    for name, module, helptext in (
-        ("analyze", "analyze", "closed-loop analysis of a configured controller"),
-        ("controller", "controller_cmd", "run the controller process (Enc(Φ̄), pk, sk_h only)"),
-        ("daemon", "daemon_cmd", "run the plant-side 10 ms daemon"),
-        ("run", "run_cmd", "run one experiment: controller process + daemon, then log and summary"),
-        ("attack", "attack", "EXPERIMENT ONLY: falsify an Enc(Φ̄) component through the controller's attack interface"),
-        ("mitm", "mitm", "EXPERIMENT ONLY: man-in-the-middle proxy between daemon and controller"),
-        ("experiment", "experiment", "the paper's experiments on the simulated stage, with figures and report.md"),
-        ("bench-metrics", "bench_metrics", "cost of the metric updates on the loop's thread, with and without a scraper"),
-        ("bench-wakeup", "bench_wakeup", "how late this machine wakes a blocked vs a spinning process (choice of realtime.wait)"),
-    ):
-        p = sub.add_parser(name, help=helptext)
-        mod = __import__(f"khe_stage.tools.{module}", fromlist=["add_arguments", "main"])
-        mod.add_arguments(p)
-        p.set_defaults(func=mod.main)
-
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    top = argparse.ArgumentParser(
+        prog="khe-stage", description=__doc__.splitlines()[0],
+        epilog="commands:\n" + "\n".join(f"  {name:<17} {c[3]}" for name, c in COMMANDS.items()),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    top.add_argument("-v", "--verbose", action="store_true", help="debug logging, and tracebacks")
+    top.add_argument("command", choices=COMMANDS, metavar="COMMAND", help="one of the commands below")
+    top.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    ns = top.parse_args(argv)
+    module, add, run, helptext = COMMANDS[ns.command]
+    mod = importlib.import_module(f"khe_stage.tools.{module}")
+    sub = argparse.ArgumentParser(prog=f"khe-stage {ns.command}", description=helptext)
+    sub.add_argument("-v", "--verbose", action="store_true", help="debug logging, and tracebacks")
+    getattr(mod, add)(sub)
+    args = sub.parse_args(ns.args)
+    args.command = ns.command
+    args.verbose = ns.verbose = args.verbose or ns.verbose
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if ns.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
     try:
-        return args.func(args)
+        return getattr(mod, run)(args)
     except KeyboardInterrupt:
         return 130
     except Exception as exc:  # a clear one-line error for the operator; the traceback with -v
         from khe_stage.daemon.errors import UserError
 
-        if isinstance(exc, UserError) and not args.verbose:
-            print(f"khe-stage {args.command}: {exc}", file=sys.stderr)
+        if isinstance(exc, UserError) and not ns.verbose:
+            print(f"khe-stage {ns.command}: {exc}", file=sys.stderr)
             return 2
         raise
 

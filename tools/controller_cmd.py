@@ -20,8 +20,12 @@ def main(args) -> int:
 
         metrics = ControllerMetrics.serve(cfg)
     server = ControllerServer(cfg, metrics=metrics, notifier=notifier)
+    if (cfg.get("experiment") or {}).get("ignore_detection"):
+        from khe_stage.tools.unchecked import compute_anyway
+
+        server.compute_anyway = compute_anyway  # EXPERIMENT ONLY: refused products computed anyway
     if args.attack_socket:
-        from .attack import AttackInterface
+        from khe_stage.tools.attack import AttackInterface
 
         AttackInterface(server, args.attack_socket).start()
     server.serve_forever(ready=lambda: notifier.ready(f"serving on {cfg['transport']['address']}"))

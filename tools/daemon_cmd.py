@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 
+from khe_stage.daemon.errors import UserError
 from khe_stage.daemon.ops import config
 from khe_stage.daemon.ops.cyclelog import write_summary
 from khe_stage.daemon.plant.service import make_plant_loop
@@ -11,12 +12,16 @@ from khe_stage.daemon.ops.notify import Notifier
 log = logging.getLogger("khe_stage.daemon")
 
 
+def add_zero_output_arguments(p) -> None:
+    p.add_argument("--config", required=True)
+
+
 def zero_output(args) -> int:
     """`khe-stage zero-output`: open the configured driver (which writes 0 A) and close it.
 
     Run by systemd's ExecStopPost after the daemon stops for any reason, a crash or a watchdog
     kill included: a killed process cannot zero the DA itself, and the board holds its output."""
-    from .. import drivers
+    from khe_stage import drivers
 
     cfg = config.load(args.config)
     if cfg["driver"]["name"] == "sim":
@@ -36,6 +41,9 @@ def add_arguments(p) -> None:
 
 def main(args) -> int:
     cfg = config.load(args.config)
+    if (cfg.get("experiment") or {}).get("ignore_detection"):
+        raise UserError(f"{args.config}: experiment.ignore_detection is for `khe-stage run` and `experiment` only; "
+                        "the daemon service always acts on ⊥")
     notifier = Notifier()
     metrics = None
     if cfg["metrics"]["enabled"]:

@@ -41,8 +41,11 @@ def _runs(dob_cfg: dict, pid_cfg: dict, config_dir: Path) -> list[tuple[str, dic
     case1, case2 = str(config_dir / "attack-case1.yaml"), str(config_dir / "attack-case2.yaml")
 
     def ignoring(cfg):
+        # Detection ignored: ⊥ is not acted on; the bounds stay as the simulated emergency stop,
+        # and latch (the paper's stage stayed stopped after its E-stop).
         c = copy.deepcopy(cfg)
         c["experiment"] = {"ignore_detection": True}
+        c["daemon"] = dict(c["daemon"], on_fault="latch")
         return c
 
     return [

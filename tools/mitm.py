@@ -1,33 +1,66 @@
 """`khe-stage mitm`: a man-in-the-middle between the plant daemon and the controller (attack tool).
 
 The plant connects to the proxy's listen address; the proxy connects to the controller and
-forwards every frame, applying rules to the frames of chosen cycles (cycle k's two requests
-have seq 8 + 2k and 9 + 2k, `plant_loop.cycle_of_seq`):
+forwards every frame, applying rules to the frames of chosen cycles (cycle k's two requests have
+seq 8 + 2k, the pre-evaluation, and 9 + 2k, the y column: `plant.loop.cycle_of_seq`).
+Components and columns are 1-based, as in Φ.
 
-    xi_eps       multiply ε of Enc(ξ̄_j^θ) in the plant's requests by λ   (j, θ 1-based, as in Φ)
-    psi_eps      multiply ε of Enc(Ψ̄_ij^θ) in the controller's replies by λ
-    xi_replace   replace Enc(ξ̄_j^θ) by a fresh, validly tagged encryption of another value
-                 (anyone can: the public key suffices); KHE accepts it, the consistency check not
-    drop         drop the replies
-    delay        hold the replies back for `seconds`
-    replay       answer with the reply recorded for cycle `source_cycle` (seq rewritten)
+    on the plant's requests
+    xi_eps            multiply ε of Enc(ξ̄_j^θ) by λ                      component: [j, θ], lam
+    xi_replace        replace Enc(ξ̄_j^θ) by a fresh, validly tagged encryption of ``value``
+                      (anyone can: the public key suffices)             component: [j, θ], value, gamma_xi
+    xi_relabel_cols   exchange the labels j and k in the request's column list (a label not in
+                      the list is written in place of the other)        columns: [j, k]
+    xi_swap           swap the ciphertexts of the ξ columns j and k     columns: [j, k]
+    on the controller's replies
+    psi_eps           multiply ε of Enc(Ψ̄_ij^θ) by λ                     component: [i, j, θ], lam
+    psi_relabel_rows  exchange the row labels i and j of the reply parts rows: [i, j]
+    psi_withhold_state  forward the first part of the y-column reply, drop the others
+    drop              drop the replies
+    delay             send each reply frame ``seconds`` after it arrived
+    replay            answer with the reply recorded for cycle ``source_cycle`` (seq rewritten)
 
-Each rule applies for cycles t0_s ≤ k·T_s < t1_s.  A rule is a dict, e.g.
-``{"kind": "psi_eps", "component": [6, 7, 2], "lam": 4, "t0_s": 5.0, "t1_s": 5.5}``.
-Local sockets only; this is a test instrument, not a network tool.
+Each rule applies for cycles t0_s ≤ k·T_s < t1_s (default: always), e.g.
+``{"kind": "psi_eps", "component": [6, 7, 2], "lam": 4, "t0_s": 5.0, "t1_s": 5.5}``.  Every
+matching rule is applied, in the order of the file; ``applied`` records (cycle, kind) for each
+rule that changed a frame.  Local sockets only; this is a test instrument, not a network tool.
 """
 from __future__ import annotations
 
+import json
 import logging
+import queue
+import signal
 import socket
 import threading
 import time
 
-from khe_stage.daemon.net import protocol
-from khe_stage.daemon.net import address
+from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.khe.types import BOTTOM
+from khe_stage.daemon.net import address, protocol
 from khe_stage.daemon.plant.loop import cycle_of_seq
 
 log = logging.getLogger("khe_stage.mitm")
+
+REQUEST_RULES = ("xi_eps", "xi_replace", "xi_relabel_cols", "xi_swap")
+REPLY_RULES = ("psi_eps", "psi_relabel_rows", "psi_withhold_state", "drop", "delay", "replay")
+KINDS = REQUEST_RULES + REPLY_RULES
+_NEEDS = {"xi_eps": ("component", "lam"), "xi_replace": ("component", "value", "gamma_xi"), "xi_relabel_cols": ("columns",),
+          "xi_swap": ("columns",), "psi_eps": ("component", "lam"), "psi_relabel_rows": ("rows",), "psi_withhold_state": (),
+          "drop": (), "delay": ("seconds",), "replay": ("source_cycle",)}
+
+
+def check_rules(rules, source: str = "rules") -> list[dict]:
+    """The rules, or a UserError naming the first bad one and what it lacks."""
+    if not isinstance(rules, list):
+        raise UserError(f"{source}: expected a JSON list of rules")
+    for n, r in enumerate(rules):
+        if not isinstance(r, dict) or r.get("kind") not in KINDS:
+            raise UserError(f"{source}: rule {n}: 'kind' must be one of {', '.join(KINDS)}")
+        missing = [key for key in _NEEDS[r["kind"]] if key not in r]
+        if missing:
+            raise UserError(f"{source}: rule {n} ({r['kind']}): missing {', '.join(missing)}")
+    return rules
 
 
 def _read(sock):
@@ -40,7 +73,7 @@ class Mitm:
     def __init__(self, listen_address: str, upstream: str, rules: list[dict], Ts: float = 0.01, pk=None, m: int = 6, n: int = 7):
         self.listen_address = listen_address
         self.upstream = upstream
-        self.rules = rules
+        self.rules = check_rules(rules)
         self.Ts = Ts
         self.pk = pk
         self.m, self.n = m, n
@@ -57,66 +90,98 @@ class Mitm:
         t = k * self.Ts
         return [r for r in self.rules if r["kind"] in kinds and r.get("t0_s", 0.0) <= t + 1e-9 < r.get("t1_s", 1e18)]
 
-    def _width(self) -> int:
-        return self.pk.width
-
     def _request(self, head: bytes, payload: bytes) -> bytes:
         _, _, ftype, seq, _ = protocol.HEADER.unpack(head)
-        rules = self._active(seq, ("xi_eps", "xi_replace")) if ftype == protocol.EVAL else []
+        rules = self._active(seq, REQUEST_RULES) if ftype == protocol.EVAL else []
         if not rules:
             return head + payload
-        rows, cols, enc_xi = protocol.unpack_eval(payload, self.m, self.n, self._width())
+        k = cycle_of_seq(seq)
+        rows, cols, enc_xi = protocol.unpack_eval(payload, self.m, self.n, self.pk.width)
         enc_xi = [list(p) for p in enc_xi]
         for r in rules:
-            j, t = r["component"][0] - 1, r["component"][1] - 1
-            if j not in cols:
-                continue
-            q = cols.index(j)
-            c = enc_xi[q][t]
-            if r["kind"] == "xi_eps":
-                enc_xi[q][t] = c._replace(eps=c.eps * r["lam"] % self.pk.p)
-            else:
-                from khe_stage.daemon.encrypted import encoder
-                from khe_stage.daemon.khe import textbook as khe_textbook
+            kind = r["kind"]
+            if kind in ("xi_eps", "xi_replace"):
+                j, t = r["component"][0] - 1, r["component"][1] - 1
+                if j not in cols:
+                    continue
+                q = cols.index(j)
+                c = enc_xi[q][t]
+                if kind == "xi_eps":
+                    enc_xi[q][t] = c._replace(eps=c.eps * r["lam"] % self.pk.p)
+                else:
+                    from khe_stage.daemon.encrypted import encoder
+                    from khe_stage.daemon.khe import textbook
 
-                m = encoder.ecd(r["value"], encoder.as_gain(r["gamma_xi"]), self.pk.p)[t]
-                enc_xi[q][t] = khe_textbook.enc(self.pk, m)
-            self.applied.append((cycle_of_seq(seq), r["kind"]))
-        return protocol.frame(ftype, seq, protocol.pack_eval(rows, cols, enc_xi, self._width()))
+                    enc_xi[q][t] = textbook.enc(self.pk, encoder.ecd(r["value"], encoder.as_gain(r["gamma_xi"]), self.pk.p)[t])
+            elif kind == "xi_relabel_cols":
+                a, b = (x - 1 for x in r["columns"])
+                if a not in cols and b not in cols:
+                    continue
+                cols = [b if j == a else a if j == b else j for j in cols]
+            elif kind == "xi_swap":
+                a, b = (x - 1 for x in r["columns"])
+                if a not in cols or b not in cols:
+                    continue
+                qa, qb = cols.index(a), cols.index(b)
+                enc_xi[qa], enc_xi[qb] = enc_xi[qb], enc_xi[qa]
+            self.applied.append((k, kind))
+        return protocol.frame(ftype, seq, protocol.pack_eval(rows, cols, enc_xi, self.pk.width))
 
-    def _reply(self, head: bytes, payload: bytes, cols_of: dict, arrived: float) -> list[bytes] | None:
-        """The frames to send the plant instead of this one (None: send nothing now)."""
+    def _reply(self, head: bytes, payload: bytes, cols_of: dict, arrived: float):
+        """(due time, frames to send the plant instead of this one); frames may be empty."""
         _, _, ftype, seq, _ = protocol.HEADER.unpack(head)
         k = cycle_of_seq(seq)
         frame = head + payload
+        due = arrived
         if k is not None:
             self.recorded.setdefault((k, seq % 2), []).append(frame)
-        for r in self._active(seq, ("psi_eps",)):
-            if ftype != protocol.EVAL_PART:
-                break
-            part = protocol.unpack_part(payload, len(cols_of.get(seq, [])), self._width())
-            i, j, t = (x - 1 for x in r["component"])
-            cols = cols_of[seq]
-            if i in part.rows and j in cols:
-                q = cols.index(j)
-                pair = list(part.rows[i][q])
-                if pair[t] is not protocol.BOTTOM:
-                    pair[t] = pair[t]._replace(eps=pair[t].eps * r["lam"] % self.pk.p)
-                    part.rows[i][q] = tuple(pair)
-                    self.applied.append((k, "psi_eps"))
-            frame = protocol.frame(ftype, seq, protocol.pack_part(part.part, part.last, part.eval_bottoms, part.rows, self._width(), part.computed_anyway))
-        for r in self._active(seq, ("drop", "delay", "replay")):
-            self.applied.append((k, r["kind"]))
-            if r["kind"] == "drop":
-                return None
-            if r["kind"] == "delay":  # each frame leaves `seconds` after it arrived
-                self._due = arrived + r["seconds"]
-            if r["kind"] == "replay":
+        rules = self._active(seq, REPLY_RULES)
+        if not rules:
+            return due, [frame]
+        part = None
+        if ftype == protocol.EVAL_PART and self.pk is not None and seq in cols_of:
+            part = protocol.unpack_part(payload, len(cols_of[seq]), self.pk.width)
+        changed = False
+        for r in rules:
+            kind = r["kind"]
+            if kind == "psi_eps" and part is not None:
+                i, j, t = (x - 1 for x in r["component"])
+                cols = cols_of[seq]
+                if i in part.rows and j in cols:
+                    q = cols.index(j)
+                    pair = list(part.rows[i][q])
+                    if pair[t] is not BOTTOM:
+                        pair[t] = pair[t]._replace(eps=pair[t].eps * r["lam"] % self.pk.p)
+                        part.rows[i][q] = tuple(pair)
+                        changed = True
+                        self.applied.append((k, kind))
+            elif kind == "psi_relabel_rows" and part is not None:
+                a, b = (x - 1 for x in r["rows"])
+                if a in part.rows or b in part.rows:
+                    part.rows = {(b if i == a else a if i == b else i): v for i, v in part.rows.items()}
+                    changed = True
+                    self.applied.append((k, kind))
+            elif kind == "psi_withhold_state":
+                if seq % 2 == 1 and ftype == protocol.EVAL_PART and part_index(frame) > 0:
+                    self.applied.append((k, kind))
+                    return due, []
+            elif kind == "drop":
+                self.applied.append((k, kind))
+                return due, []
+            elif kind == "delay":
+                due = arrived + r["seconds"]
+                self.applied.append((k, kind))
+            elif kind == "replay":
                 old = self.recorded.get((r["source_cycle"], seq % 2))
                 if old:
                     src = old[min(part_index(frame), len(old) - 1)]
-                    return [protocol.frame(protocol.HEADER.unpack(src[:12])[2], seq, src[12:])]
-        return [frame]
+                    frame = protocol.frame(protocol.HEADER.unpack(src[:12])[2], seq, src[12:])
+                    part = None  # what follows applies to the replayed frame as it is
+                    self.applied.append((k, kind))
+        if changed and part is not None:
+            frame = protocol.frame(ftype, seq, protocol.pack_part(part.part, part.last, part.eval_bottoms, part.rows,
+                                                                  self.pk.width, part.computed_anyway))
+        return due, [frame]
 
     # ---- plumbing -----------------------------------------------------------------------------
     def start(self) -> "Mitm":
@@ -140,29 +205,31 @@ class Mitm:
             except OSError:
                 plant.close()
                 continue
+            plant.settimeout(None)
             cols_of: dict = {}
             threading.Thread(target=self._pump_requests, args=(plant, up, cols_of), daemon=True).start()
             threading.Thread(target=self._pump_replies, args=(up, plant, cols_of), daemon=True).start()
         self._srv.close()
+        address.unlink(self.listen_address)
 
     def _pump_requests(self, src, dst, cols_of) -> None:
         try:
             while True:
                 head, payload = _read(src)
                 _, _, ftype, seq, _ = protocol.HEADER.unpack(head)
-                if ftype == protocol.EVAL and self.pk is not None:
+                if ftype == protocol.EVAL and len(payload) > 1:
                     k = payload[0]
-                    c = payload[1 + k]
+                    c = payload[1 + k] if len(payload) > 1 + k else 0
                     cols_of[seq] = list(payload[2 + k : 2 + k + c])
                 dst.sendall(self._request(head, payload) if self.pk is not None else head + payload)
+                if len(cols_of) > 64:  # keep the latest requests' column lists only
+                    del cols_of[min(cols_of)]
         except (OSError, protocol.ProtocolError, ConnectionError):
             src.close()
             dst.close()
 
     def _pump_replies(self, src, dst, cols_of) -> None:
         """Read replies as they come (timestamped on arrival); a second thread sends each when due."""
-        import queue
-
         out: queue.SimpleQueue = queue.SimpleQueue()
 
         def sender():
@@ -182,11 +249,9 @@ class Mitm:
         try:
             while True:
                 head, payload = _read(src)
-                arrived = time.monotonic()
-                self._due = arrived
-                frames = self._reply(head, payload, cols_of, arrived)
+                due, frames = self._reply(head, payload, cols_of, time.monotonic())
                 if frames:
-                    out.put((self._due, frames))
+                    out.put((due, frames))
         except (OSError, protocol.ProtocolError, ConnectionError):
             out.put(None)
             src.close()
@@ -198,6 +263,14 @@ def part_index(frame: bytes) -> int:
     return frame[12] if protocol.HEADER.unpack(frame[:12])[2] == protocol.EVAL_PART and len(frame) > 12 else 0
 
 
+def load_rules(path) -> list[dict]:
+    try:
+        rules = json.loads(open(path).read())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path}: cannot read MITM rules: {exc}") from None
+    return check_rules(rules, str(path))
+
+
 def add_arguments(p) -> None:
     p.add_argument("--config", required=True, help="the daemon's config (for pk, T_s and Φ's shape)")
     p.add_argument("--listen", required=True, help="address the daemon connects to (unix:PATH)")
@@ -206,21 +279,30 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
-    import json as _json
-
-    from khe_stage.daemon.ops import config as _config
     from khe_stage.daemon.khe import keyfiles
+    from khe_stage.daemon.ops import config as _config
+    from khe_stage.daemon.ops.notify import Notifier
 
     cfg = _config.load(args.config)
     design = _config.controller_design(cfg)
     pk = keyfiles.load_public_key(cfg["keys"]["public"])
-    rules = _json.loads(open(args.rules).read())
+    rules = load_rules(args.rules)
     m, n = design.Phi.shape
     proxy = Mitm(args.listen, args.upstream, rules, cfg["controller"]["Ts"], pk, m, n).start()
-    log.warning("MITM proxy %s -> %s with %d rules; Ctrl-C stops", args.listen, args.upstream, len(rules))
+    log.warning("MITM proxy %s -> %s with %d rules; SIGTERM or Ctrl-C stops", args.listen, args.upstream, len(rules))
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    notifier = Notifier()
+    notifier.ready(f"proxying {args.listen} -> {args.upstream}")
     try:
-        while True:
-            time.sleep(1)
+        while not stop.wait(0.5):
+            pass
     except KeyboardInterrupt:
-        proxy.stop()
+        pass
+    proxy.stop()
+    time.sleep(0.3)  # let the accept thread close and unlink the socket
+    kinds: dict = {}
+    for _, kind in proxy.applied:
+        kinds[kind] = kinds.get(kind, 0) + 1
+    log.warning("MITM stopped; rules applied: %s", kinds or "none")
     return 0

@@ -4,6 +4,7 @@
     2. Enc(Φ̄) of the configured controller, written to keys.enc_phi (fresh for every run)
     3. DIR/controller.yaml: the same config without keys.decryption, for the controller process
     4. start `khe-stage controller` as a child process; wait for its READY=1 on a notify socket
+    4a. with --mitm RULES.json, start `khe-stage mitm` the same way, and point the plant at it
     5. run the plant loop in this process, in real time, for reference.duration_s
     6. stop the controller (SIGTERM), and write DIR/log.csv and DIR/summary.json
 
@@ -27,7 +28,7 @@ from khe_stage.daemon.ops import config
 from khe_stage.daemon.encrypted import matrix as encrypted_product
 from khe_stage.daemon.khe import keyfiles
 from khe_stage.daemon.khe import textbook as khe_textbook
-from khe_stage.daemon.ops.cyclelog import summarize, write_summary
+from khe_stage.daemon.ops.cyclelog import write_summary
 from khe_stage.daemon.errors import UserError
 from khe_stage.daemon.plant.service import make_plant_loop
 
@@ -39,6 +40,18 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="output directory for log.csv, summary.json, controller.log")
     p.add_argument("--duration", type=float, help="override reference.duration_s (seconds)")
     p.add_argument("--attack", help="EXPERIMENT ONLY: attack scenario YAML applied inside the controller")
+    p.add_argument("--mitm", help="EXPERIMENT ONLY: JSON rules for a man-in-the-middle proxy process between the two (see `khe-stage mitm`)")
+
+
+def detection_policy(cfg: dict):
+    """EXPERIMENT ONLY: the 'detection ignored' policy when the config asks for it, else None
+    (the loop's own: ⊥ is a fault)."""
+    if (cfg.get("experiment") or {}).get("ignore_detection"):
+        from khe_stage.tools.unchecked import IgnoreDetection
+
+        log.warning("experiment.ignore_detection: ⊥ will be recorded but NOT acted on")
+        return IgnoreDetection()
+    return None
 
 
 def ensure_keys(cfg: dict) -> None:
@@ -67,13 +80,15 @@ def controller_config(cfg: dict, path: Path) -> Path:
     return path
 
 
-class ControllerProcess:
-    """The controller as a child process, started and stopped like systemd would."""
+class ServiceProcess:
+    """A `khe-stage` subcommand as a child process, started and stopped like systemd would:
+    started with a NOTIFY_SOCKET and waited for until it reports READY=1, stopped by SIGTERM."""
 
-    def __init__(self, config_path: Path, log_path: Path, extra_args=(), env=None):
-        self.config_path = config_path
+    name = "service"
+
+    def __init__(self, argv: list[str], log_path: Path, env=None):
+        self.argv = list(argv)
         self.log_path = log_path
-        self.extra_args = list(extra_args)
         self.env = env
         self.proc: subprocess.Popen | None = None
 
@@ -85,7 +100,7 @@ class ControllerProcess:
         env = dict(self.env or os.environ, NOTIFY_SOCKET=addr)
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "khe_stage.tools.cli", "controller", "--config", str(self.config_path), *self.extra_args],
+            [sys.executable, "-m", "khe_stage.tools.cli", *self.argv],
             stdout=self._log, stderr=subprocess.STDOUT, env=env, stdin=subprocess.DEVNULL,
         )
         give_up = time.monotonic() + timeout_s
@@ -93,13 +108,13 @@ class ControllerProcess:
             ns.settimeout(0.2)
             while time.monotonic() < give_up:
                 if self.proc.poll() is not None:
-                    raise UserError(f"controller exited with {self.proc.returncode} during start-up:\n{self.tail()}")
+                    raise UserError(f"{self.name} exited with {self.proc.returncode} during start-up:\n{self.tail()}")
                 try:
                     if b"READY=1" in ns.recv(4096):
                         return
                 except socket.timeout:
                     continue
-            raise UserError(f"controller did not report READY within {timeout_s} s:\n{self.tail()}")
+            raise UserError(f"{self.name} did not report READY within {timeout_s} s:\n{self.tail()}")
         finally:
             ns.close()
             os.unlink(addr)
@@ -125,7 +140,25 @@ class ControllerProcess:
         return self.proc.returncode
 
 
-def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None = None, progress=None) -> dict:
+class ControllerProcess(ServiceProcess):
+    name = "controller"
+
+    def __init__(self, config_path: Path, log_path: Path, extra_args=(), env=None):
+        super().__init__(["controller", "--config", str(config_path), *extra_args], log_path, env)
+
+
+class MitmProcess(ServiceProcess):
+    """EXPERIMENT ONLY: `khe-stage mitm` between the plant and the controller, in its own process."""
+
+    name = "mitm"
+
+    def __init__(self, config_path: Path, listen: str, upstream: str, rules: Path, log_path: Path):
+        super().__init__(["mitm", "--config", str(config_path), "--listen", listen, "--upstream", upstream, "--rules", str(rules)], log_path)
+
+
+def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None = None, mitm_rules: str | None = None) -> dict:
+    """One run: controller process (and, with ``mitm_rules``, a proxy process in front of it),
+    the plant loop in this process; returns the summary, also written to DIR/summary.json."""
     out.mkdir(parents=True, exist_ok=True)
     ensure_keys(cfg)
     encrypt_phi(cfg)
@@ -134,13 +167,23 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
     if attack:
         extra = ["--attack-socket", str(out / "attack.sock")]
     controller = ControllerProcess(ctl_cfg, out / "controller.log", extra)
+    proxy = None
+    if mitm_rules:
+        from khe_stage.tools.mitm import load_rules
+
+        load_rules(mitm_rules)  # a bad rules file is refused before anything starts
+        plant_address = f"unix:{(out / 'mitm.sock').resolve()}"
+        proxy = MitmProcess(ctl_cfg, plant_address, cfg["transport"]["address"], Path(mitm_rules), out / "mitm.log")
+        cfg = dict(cfg, transport=dict(cfg["transport"], address=plant_address))
     duration = cfg["reference"]["duration_s"] if duration is None else duration
     summary = None
     loop = cyclelog = None
     try:
         controller.start()
+        if proxy is not None:
+            proxy.start()
         if attack:
-            from .attack import schedule_attack
+            from khe_stage.tools.attack import schedule_attack
 
             schedule_attack(out / "attack.sock", attack, cfg["controller"]["Ts"])
         metrics = None
@@ -148,17 +191,17 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
             from khe_stage.daemon.ops.metrics import DaemonMetrics
 
             metrics = DaemonMetrics.serve(cfg, key_bits=keyfiles.load_public_key(cfg["keys"]["public"]).bits)
-        loop, cyclelog = make_plant_loop(cfg, out / "log.csv", metrics=metrics)
+        loop, cyclelog = make_plant_loop(cfg, out / "log.csv", metrics=metrics, detection=detection_policy(cfg))
         with loop.driver:
             summary = loop.run(duration)
     finally:
+        if proxy is not None:
+            proxy.stop()
         rc = controller.stop()
         if cyclelog is not None:
             cyclelog.close()
         if summary is None:  # a failed run still leaves what it recorded
-            rows = cyclelog.rows if cyclelog is not None else []
-            summary = summarize(rows, cfg["controller"]["Ts"], loop.deadline_misses if loop else 0, loop.overruns if loop else 0,
-                                skipped_periods=loop.skipped_periods if loop else 0, extra={"failed": True})
+            summary = loop.summary(failed=True) if loop is not None else {"cycles": 0, "failed": True}
         summary["controller_exit_code"] = rc
         summary["config"] = cfg.get("_source")
         write_summary(out / "summary.json", summary)
@@ -167,7 +210,7 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
 
 def main(args) -> int:
     cfg = config.load(args.config)
-    summary = run(cfg, Path(args.out), args.duration, args.attack)
+    summary = run(cfg, Path(args.out), args.duration, args.attack, args.mitm)
     keep = ("rho", "cycles", "deadline_misses", "zeroed_cycles", "latency_ms", "cycle_ms")
     print(json.dumps({k: summary.get(k) for k in keep} | {"detections": len(summary["detections"])}, indent=1))
     print(f"log: {Path(args.out) / 'log.csv'}  summary: {Path(args.out) / 'summary.json'}")

@@ -60,3 +60,31 @@ def dec_plus_unchecked(crypto, rows: dict, forced: dict) -> dict:
                 acc += 0  # a sign that decodes to nothing contributes nothing
         out[i] = acc
     return out
+
+
+def compute_anyway(engine, out: dict, cols, enc_xi) -> dict:
+    """Controller hook (`ControllerServer.compute_anyway`): the products Eval refused in ``out``,
+    computed without checks, as {(row, position in the column list, θ): ciphertext}."""
+    forced = {}
+    for i, pairs in out.items():
+        for q, pair in enumerate(pairs):
+            for t, c in enumerate(pair):
+                if c is BOTTOM:
+                    forced[(i, q, t)] = eval_unchecked(engine.khe, engine.phi[i][cols[q]][t], enc_xi[q][t])
+    return forced
+
+
+class IgnoreDetection:
+    """Plant hook (`PlantLoop(detection=…)`): ⊥ is recorded but not acted on, and a row with a
+    falsified product is summed from what the falsified ciphertexts decrypt to.  The ξ and ǔ
+    bounds stay active: they are the simulated emergency stop of the paper's case 2."""
+
+    ignores = True
+
+    def row_sum(self, crypto, ex, i: int):
+        if i not in ex.rows:
+            return None
+        if ex.acc.get(i) is not None:
+            return ex.acc[i]
+        forced = {key: c for key, c in ex.forced.items() if key[0] == i}
+        return dec_plus_unchecked(crypto, {i: ex.rows[i]}, forced)[i]

@@ -40,7 +40,7 @@ Conventional PID: x = x_c, ξ = [e(t−1), w(t−1), r, y], Φ = [[A_c, B_c], [C
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -74,16 +74,46 @@ def zoh_plant(K: float, a: float, Ts: float) -> tuple[np.ndarray, np.ndarray, np
     return Ap, Bp, np.array([1.0, 0.0])
 
 
+# The shape of each controller: its ξ components, in order (ψ is ξ's state part, then u).
+XI_NAMES = {
+    "dob_pid": ["e(t-1)", "w(t-1)", "xhat_p1(t)", "xhat_p2(t)", "dhat(t)", "r(t)", "y(t)"],
+    "pid": ["e(t-1)", "w(t-1)", "r(t)", "y(t)"],
+}
+# Default bounds on |ξ_j| by component (metres, m·s, m/s, amperes): generous for a 1.25 m stage.
+DEFAULT_XI_BOUNDS = {"e(t-1)": 2.0, "w(t-1)": 20.0, "xhat_p1(t)": 2.0, "xhat_p2(t)": 10.0, "dhat(t)": 20.0, "r(t)": 2.0, "y(t)": 2.0}
+
+
+def xi_size(kind: str) -> int:
+    """Number of ξ components of a controller kind (7 for dob_pid, 4 for pid)."""
+    try:
+        return len(XI_NAMES[kind])
+    except KeyError:
+        raise ValueError(f"unknown controller kind {kind!r} (expected one of {', '.join(XI_NAMES)})") from None
+
+
+def default_xi_bounds(kind: str) -> list[float]:
+    return [DEFAULT_XI_BOUNDS[name] for name in XI_NAMES[kind]]
+
+
 @dataclass
 class ControllerDesign:
-    """x(t+1) = A x + B v, u = C x + D v, and its Φ; ξ = [x; v], ψ = [x(t+1); u]."""
+    """x(t+1) = A x + B v, u = C x + D v, and its Φ; ξ = [x; v], ψ = [x(t+1); u].
+
+    It also knows where things are in ξ and ψ (the loop asks it, never counts indices itself):
+    the integrator w, the DOB's x̂_p and d̂ (dob_pid only), r and y; and how to bend the state
+    when the actuator saturates (`anti_windup`) or when the loop re-initialises it
+    (`initial_state`)."""
 
     kind: str
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
     D: np.ndarray
-    xi_names: list = field(default_factory=list)
+    Bp: np.ndarray | None = None  # the plant's input matrix, for the observer's anti-windup (dob_pid)
+
+    @property
+    def xi_names(self) -> list[str]:
+        return XI_NAMES[self.kind]
 
     @property
     def Phi(self) -> np.ndarray:
@@ -94,9 +124,56 @@ class ControllerDesign:
         return self.A.shape[0]
 
     @property
+    def n_xi(self) -> int:
+        return len(self.xi_names)
+
+    @property
     def u_row(self) -> int:
         """Index (0-based) of the row of Φ that yields u: the last one."""
         return self.n_state
+
+    @property
+    def y_column(self) -> int:
+        """Index of y(t) in ξ: the only component new at the sampling instant."""
+        return self.xi_names.index("y(t)")
+
+    @property
+    def known_columns(self) -> list[int]:
+        """The ξ components known before sampling: x̌(t) and r(t)."""
+        return [j for j in range(self.n_xi) if j != self.y_column]
+
+    @property
+    def dhat_index(self) -> int | None:
+        """Index of d̂ in the controller state (None for a controller without a DOB)."""
+        return self.xi_names.index("dhat(t)") if "dhat(t)" in self.xi_names else None
+
+    def anti_windup(self, x_next: np.ndarray, xi: np.ndarray, u: float, u_applied: float) -> np.ndarray:
+        """x̌(t+1) corrected for an actuator that applied ``u_applied`` instead of ǔ = ``u`` (A).
+
+        * Integrator: conditional integration.  w(t) = w(t−1) + T_s e(t) is held at w(t−1) when
+          the integration would drive u further into saturation, (u − u_applied)·e(t) > 0.
+        * DOB: the observer assumed the input u = C x + D v (it was eliminated from eq. "dob_a");
+          the plant got u_applied, so x̂_p(t+1) += B_p (u_applied − u), exactly the observer
+          driven by the applied input.  d̂ then does not absorb the saturation as a disturbance.
+        """
+        x = np.array(x_next, dtype=float)
+        iw = self.xi_names.index("w(t-1)")
+        e_now = x[self.xi_names.index("e(t-1)")]  # ψ's first state entry is e(t)
+        if (u - u_applied) * e_now > 0:
+            x[iw] = xi[iw]
+        if self.Bp is not None:
+            i1 = self.xi_names.index("xhat_p1(t)")
+            x[i1 : i1 + 2] += self.Bp * (u_applied - u)
+        return x
+
+    def initial_state(self, r: float, y: float) -> np.ndarray:
+        """A controller state x̌ consistent with the measurement, for a bumpless restart.
+
+        e(t−1) = r − y (no derivative kick on the next cycle), w = 0, x̂_p = [y, 0] (the observer
+        starts at the measured position, at rest: no observer transient), d̂ = 0.  The first
+        current after it is then K_p e + K_i T_s e, the PID's own response to the present error."""
+        values = {"e(t-1)": r - y, "w(t-1)": 0.0, "xhat_p1(t)": y, "xhat_p2(t)": 0.0, "dhat(t)": 0.0}
+        return np.array([values[name] for name in self.xi_names[: self.n_state]])
 
 
 def pid_blocks(Kp: float, Ki: float, Kd: float, Ts: float):
@@ -127,14 +204,13 @@ def dob_pid(Ap, Bp, Cp, Kp, Ki, Kd, Ts, Lx, Ld) -> ControllerDesign:
     A = np.block([[Ac, np.zeros((2, 3))], [Bd, Ad]])
     B = np.vstack([Bc, Cd])
     C = np.concatenate([Cc, [0.0, 0.0, 1.0]])
-    names = ["e(t-1)", "w(t-1)", "xhat_p1(t)", "xhat_p2(t)", "dhat(t)", "r(t)", "y(t)"]
-    return ControllerDesign("dob_pid", A, B, C, Dc.copy(), names)
+    return ControllerDesign("dob_pid", A, B, C, Dc.copy(), Bp=Bp.copy())
 
 
 def pid(Kp, Ki, Kd, Ts) -> ControllerDesign:
     """The conventional PID controller: Φ is 3×4."""
     Ac, Bc, Cc, Dc = pid_blocks(Kp, Ki, Kd, Ts)
-    return ControllerDesign("pid", Ac, Bc, Cc, Dc, ["e(t-1)", "w(t-1)", "r(t)", "y(t)"])
+    return ControllerDesign("pid", Ac, Bc, Cc, Dc)
 
 
 def plant_matrices(plant: dict, Ts: float):

@@ -18,11 +18,26 @@ from khe_stage.daemon.control.reference import Reference
 
 
 class VirtualClock:
-    def __init__(self):
-        self.t = 0.0
+    """Virtual time, in seconds: it moves only when someone sleeps (`sleep_until`, `advance`).
+
+    The loop's clock interface (`now`, `sleep_until`, as `realtime.MonotonicClock`) and a
+    callable for the simulated driver, so a whole loop can run in virtual time with nothing
+    measuring a duration."""
+
+    def __init__(self, t: float = 0.0):
+        self.t = t
 
     def __call__(self) -> float:
         return self.t
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, deadline: float) -> None:
+        self.t = max(self.t, deadline)
+
+    def advance(self, seconds: float) -> None:
+        self.t += seconds
 
 
 def simulate(cfg: dict, encrypted: bool = False, keyset=None, steps: int | None = None) -> dict:
@@ -63,7 +78,8 @@ def simulate(cfg: dict, encrypted: bool = False, keyset=None, steps: int | None 
                 psi = Phi @ xi
             u, x = psi[design.u_row], psi[: design.n_state]
             drv.write_current_a(u)
-            for key, v in zip(out, (t, r, y, u, x[4] if design.kind == "dob_pid" else np.nan)):
+            dhat = x[design.dhat_index] if design.dhat_index is not None else np.nan
+            for key, v in zip(out, (t, r, y, u, dhat)):
                 out[key].append(float(v))
             clock.t += Ts
     return out

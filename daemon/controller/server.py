@@ -58,8 +58,10 @@ class ControllerServer:
         self.address = cfg["transport"]["address"]
         self.metrics = metrics
         self.notifier = notifier
-        self.attack = None  # set by the attack test interface (tools/attack.py), off by default
-        self.ignore_detection = bool(cfg.get("experiment", {}) and cfg["experiment"].get("ignore_detection"))
+        # Experiment-only hooks, injected from tools/ and absent otherwise: the attack test
+        # interface (tools/attack.py) and the products refused with detection ignored (tools/unchecked.py).
+        self.attack = None
+        self.compute_anyway = None
         self._stop = False
         self.requests = 0
         self.errors = 0
@@ -174,38 +176,14 @@ class ControllerServer:
         self.requests += 1
         if self.attack is not None:
             self.attack.apply(self.engine, seq)
-        vxi = self.engine.verify_xi(enc_xi)
-        # Every ⊥ in the requested columns goes into the first part, so the plant knows of a ⊥
-        # in any row before it actuates.
-        bottoms = [
-            (i + 1, j + 1, t + 1)
-            for i in range(self.engine.m)
-            for q, j in enumerate(cols)
-            for t in range(2)
-            if vxi[q][t] is BOTTOM or self.engine.verified_phi(i, j, t) is BOTTOM
-        ]
         w = self.pk.width
+        bottoms = []
         # One part per row, in the plant's order: the plant decrypts row i while row i+1 is
         # evaluated here, and actuates as soon as the first (u) row is in.
-        for part, i in enumerate(rows):
-            out = {i: self.engine.evaluate_row(i, vxi, cols)}
-            forced = self._compute_anyway(out, cols, enc_xi) if (bottoms and self.ignore_detection) else None
-            last = part == len(rows) - 1
+        for part, last, bottoms, out, forced in self.engine.answer(rows, cols, enc_xi, self.compute_anyway):
             conn.sendall(protocol.frame(protocol.EVAL_PART, seq, protocol.pack_part(part, last, bottoms, out, w, forced)))
         if self.metrics:
             self.metrics.request_done(time.perf_counter() - t0, bottoms)
-
-    def _compute_anyway(self, out: dict, cols, enc_xi) -> dict:
-        """EXPERIMENT ONLY (detection ignored): the products Eval refused, computed without checks."""
-        from khe_stage.tools.unchecked import eval_unchecked
-
-        forced = {}
-        for i, pairs in out.items():
-            for q, pair in enumerate(pairs):
-                for t, c in enumerate(pair):
-                    if c is BOTTOM:
-                        forced[(i, q, t)] = eval_unchecked(self.engine.khe, self.engine.phi[i][cols[q]][t], enc_xi[q][t])
-        return forced
 
 
 def _wait_readable(conn: socket.socket, timeout_s: float, spin: bool) -> bool:

@@ -16,6 +16,7 @@ from khe_stage.daemon.encrypted import encoder
 from khe_stage.daemon.khe import textbook as khe_textbook
 from khe_stage.daemon.errors import UserError
 from khe_stage.daemon.khe.types import BOTTOM
+from khe_stage.daemon.plant.record import Component
 
 
 class ConsistencyCheck:
@@ -36,15 +37,21 @@ class ConsistencyCheck:
                     if encoder.ecd(float(v), g, pk.p) != (self.phi_bar[(i, j, 0)], self.phi_bar[(i, j, 1)]):
                         raise UserError(f"Enc(Φ̄) does not hold the configured controller: Φ_{i + 1}{j + 1} differs")
 
-    def check(self, phase, rows) -> list:
-        """[(i, j, θ)] (1-based) of the given rows whose decrypted product is not Φ̄·ξ̄."""
+    def check(self, exchange, rows) -> list:
+        """[Component] of the given rows (0-based indices) whose decrypted product is not Φ̄·ξ̄.
+
+        ``exchange`` is what the plant sent and got back: its columns ``cols``, the ξ̄ it encrypted
+        (``xi_plain``, in that column order) and the decrypted products ``plains[(i, j, θ)]``.
+        Because Φ̄ and ξ̄ are the plant's own, this also binds *position*: a reply row relabelled
+        as another row, a rewritten column list or two swapped ξ columns give products that fail
+        here whenever the swapped values differ."""
         failed = []
         for i in rows:
-            for q, j in enumerate(phase.cols):
+            for q, j in enumerate(exchange.cols):
                 for t in range(2):
-                    m = phase.plains.get((i, j, t))
+                    m = exchange.plains.get((i, j, t))
                     if m is None or m is BOTTOM:
                         continue  # already a ⊥, reported as such
-                    if int(m) != self.phi_bar[(i, j, t)] * phase.xi_plain[q][t] % self.p:
-                        failed.append((i + 1, j + 1, t + 1))
+                    if int(m) != self.phi_bar[(i, j, t)] * exchange.xi_plain[q][t] % self.p:
+                        failed.append(Component(i + 1, j + 1, t + 1, "consistency"))
         return failed

@@ -88,6 +88,27 @@ class ControllerEngine:
         return out
 
 
+    def answer(self, rows: list[int], cols: list[int], enc_xi, compute_anyway=None):
+        """The reply to one request, part by part: yields (part, last, eval_bottoms, {i: row},
+        forced) for each requested row in the requested order (u row first).
+
+        ``eval_bottoms`` lists every component (i, j, θ), 1-based, of the requested columns and
+        *all* rows for which Eval returns ⊥; it goes into every part, so the plant knows of any ⊥
+        before it actuates.  ``compute_anyway(engine, out, cols, enc_xi)`` is the experiment-only
+        hook (tools/unchecked.py) that computes refused products for 'detection ignored' runs."""
+        vxi = self.verify_xi(enc_xi)
+        bottoms = [
+            (i + 1, j + 1, t + 1)
+            for i in range(self.m)
+            for q, j in enumerate(cols)
+            for t in range(2)
+            if vxi[q][t] is BOTTOM or self.verified_phi(i, j, t) is BOTTOM
+        ]
+        for part, i in enumerate(rows):
+            out = {i: self.evaluate_row(i, vxi, cols)}
+            forced = compute_anyway(self, out, cols, enc_xi) if (bottoms and compute_anyway is not None) else None
+            yield part, part == len(rows) - 1, bottoms, out, forced
+
 # ---- the plant's side (sk_d) -----------------------------------------------------------------
 class PlantCrypto:
     """Enc(ξ̄) and Dec+ for the plant, with Enc's randomizers precomputed in idle time."""

@@ -16,6 +16,7 @@ from typing import Any
 
 import yaml
 
+from khe_stage.daemon.control import design
 from khe_stage.drivers.stage_model import StageParams
 from khe_stage.daemon.errors import UserError
 
@@ -139,7 +140,8 @@ SCHEMA = Section(
                 "gamma_phi": Key("float", "quantization gain γΦ", 1e15, min=0),
                 "gamma_xi": Key("float", "quantization gain γξ", 1e16, min=0),
                 "xi_bounds": Key("floats", "bound on |ξ_j| per component (overflow check and run-time bounds)", None, nullable=True),
-                "u_bound_amperes": Key("float", "decoded |ǔ| above this is treated like ⊥", 10.0, "A", min=0),
+                "u_bound_amperes": Key("float", "decoding sanity bound: a decoded |ǔ| above it is a fault like ⊥ (must exceed the "
+                                       "driver's max_current_amperes, to which a valid ǔ is saturated)", 10.0, "A", min=0),
             },
             "encoding and the overflow guarantee",
         ),
@@ -161,6 +163,10 @@ SCHEMA = Section(
         "daemon": Section(
             {
                 "reply_deadline_s": Key("float", "latest arrival of the u-row reply after the cycle start", 0.006, "s", min=1e-4),
+                "state_deadline_s": Key("float", "latest arrival of the state-row replies after the cycle start: a current "
+                                        "written from the u row never stays on past it if they are missing", 0.008, "s", min=1e-4),
+                "reinit_after_cycles": Key("int", "resume only: re-initialise x̌ from the measurement after this many consecutive "
+                                           "cycles in which the held state failed its bounds (0 = never); never for ⊥", 3, min=0),
                 "on_fault": Key("str", "after a fault: resume on the next valid reply, or latch at 0 A until re-armed", "resume", choices=("resume", "latch")),
                 "reconnect_initial_s": Key("float", "first reconnect back-off", 0.02, "s", min=0.001),
                 "reconnect_max_s": Key("float", "largest reconnect back-off", 1.0, "s", min=0.001),
@@ -354,6 +360,14 @@ def _cross_checks(cfg: dict, src: str) -> None:
         _fail(src, "driver.sim.static_friction_amperes", "must be at least driver.sim.coulomb_friction_amperes")
     if cfg["daemon"]["reply_deadline_s"] >= cfg["controller"]["Ts"]:
         _fail(src, "daemon.reply_deadline_s", f"must be shorter than the period controller.Ts ({cfg['controller']['Ts']} s)")
+    if not cfg["daemon"]["reply_deadline_s"] < cfg["daemon"]["state_deadline_s"] < cfg["controller"]["Ts"]:
+        _fail(src, "daemon.state_deadline_s", f"must lie between daemon.reply_deadline_s ({cfg['daemon']['reply_deadline_s']} s) "
+                                              f"and the period controller.Ts ({cfg['controller']['Ts']} s)")
+    drv = cfg["driver"].get(cfg["driver"]["name"])
+    limit = drv.get("max_current_amperes") if isinstance(drv, dict) else None
+    if limit is not None and not cfg["crypto"]["u_bound_amperes"] > limit:
+        _fail(src, "crypto.u_bound_amperes", f"must exceed driver.{cfg['driver']['name']}.max_current_amperes ({limit} A): "
+                                             "a valid ǔ beyond the current limit is saturated, only a ǔ beyond this bound is a fault")
     p = cfg["plant"]
     if (p["Ap"] is None) != (p["Bp"] is None):
         _fail(src, "plant.Ap" if p["Ap"] is None else "plant.Bp", "Ap and Bp go together")
@@ -361,7 +375,7 @@ def _cross_checks(cfg: dict, src: str) -> None:
         _fail(src, "plant.Ap", "expected a 2×2 matrix")
     if cfg["reference"]["profile"] == "steps" and not cfg["reference"]["steps"]:
         _fail(src, "reference.steps", "is required when reference.profile is 'steps'")
-    n_xi = 7 if cfg["controller"]["kind"] == "dob_pid" else 4
+    n_xi = design.xi_size(cfg["controller"]["kind"])
     b = cfg["crypto"]["xi_bounds"]
     if b is not None and len(b) != n_xi:
         _fail(src, "crypto.xi_bounds", f"expected {n_xi} bounds for controller.kind {cfg['controller']['kind']}, got {len(b)}")
@@ -389,20 +403,13 @@ def load(path) -> dict:
     return cfg
 
 
-def default_xi_bounds(kind: str) -> list[float]:
-    """Bounds on |ξ| used when crypto.xi_bounds is not given (metres, m·s, m/s, amperes)."""
-    # e, w, x̂p1 (m), x̂p2 (m/s), d̂ (A), r (m), y (m): generous for a 1.25 m stage.
-    return [2.0, 20.0, 2.0, 10.0, 20.0, 2.0, 2.0] if kind == "dob_pid" else [2.0, 20.0, 2.0, 2.0]
-
-
 def xi_bounds(cfg: dict) -> list[float]:
-    return cfg["crypto"]["xi_bounds"] or default_xi_bounds(cfg["controller"]["kind"])
+    """Bounds on |ξ_j|: crypto.xi_bounds, or the design's defaults (`design.DEFAULT_XI_BOUNDS`)."""
+    return cfg["crypto"]["xi_bounds"] or design.default_xi_bounds(cfg["controller"]["kind"])
 
 
 def controller_design(cfg: dict):
     """The ControllerDesign of a validated config (one code path: design.build)."""
-    from khe_stage.daemon.control import design
-
     c = cfg["controller"]
     return design.build(c["kind"], c["Ts"], cfg["plant"], c["gains"], c["observer"])
 

@@ -10,9 +10,11 @@ Daemon (port metrics.daemon_port):
     khe_stage_phase_seconds{phase}                histogram  enc, round_trip (send → u row), dec, pre
     khe_stage_sensor_to_actuator_seconds          histogram  encoder read → DA write
     khe_stage_cycles_total                        counter
-    khe_stage_deadline_misses_total               counter    late replies and overruns
+    khe_stage_deadline_misses_total               counter    periods that missed a deadline (plant.stats)
+    khe_stage_fault_to_zero_seconds               histogram  fault known → 0 A written
+    khe_stage_saturated_cycles_total              counter    cycles whose ǔ was clamped to the current limit
     khe_stage_overruns_total                      counter    cycles that ended after the next deadline
-    khe_stage_zeroed_cycles_total{reason}         counter    bottom, timeout, lost, bounds, driver, ...
+    khe_stage_zeroed_cycles_total{reason}         counter    by the kind of the cycle's first fault (record.FaultKind)
     khe_stage_detections_total{where,component}   counter    ⊥ per component "i.j.θ", where eval|dec|consistency
     khe_stage_reference_meters, _position_meters, _tracking_error_meters, _current_amperes,
     khe_stage_disturbance_estimate_amperes         gauges     the live r, y, e, u, d̂
@@ -28,6 +30,7 @@ from __future__ import annotations
 import logging
 import math
 
+from khe_stage.daemon.plant.record import FaultKind
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, start_http_server
 
 log = logging.getLogger("khe_stage.metrics")
@@ -44,7 +47,10 @@ class DaemonMetrics:
         self.latency = Histogram("khe_stage_sensor_to_actuator_seconds", "From reading the encoder to writing the DA",
                                  buckets=BUCKETS_S, registry=r)
         self.cycles = Counter("khe_stage_cycles", "Control cycles run", registry=r)
-        self.misses = Counter("khe_stage_deadline_misses", "Late replies and overruns", registry=r)
+        self.misses = Counter("khe_stage_deadline_misses", "Periods that missed a deadline (late reply, overrun, skipped)", registry=r)
+        self.fault_to_zero = Histogram("khe_stage_fault_to_zero_seconds", "From the instant a fault is known to the 0 A write",
+                                       buckets=BUCKETS_S, registry=r)
+        self.saturated = Counter("khe_stage_saturated_cycles", "Cycles whose current was clamped to the driver's limit", registry=r)
         self.overruns = Counter("khe_stage_overruns", "Cycles that ended after the next deadline", registry=r)
         self.zeroed = Counter("khe_stage_zeroed_cycles", "Cycles whose output was forced to 0 A", ["reason"], registry=r)
         self.detections = Counter("khe_stage_detections", "Error symbols (⊥) per component", ["where", "component"], registry=r)
@@ -56,11 +62,10 @@ class DaemonMetrics:
         Gauge("khe_stage_key_bits", "Key length ℓ (bits of p)", registry=r).set(key_bits)
         Info("khe_stage_build", "khe-stage version and controller", registry=r).info({"version": VERSION, "controller": controller})
         # Pre-create the label sets the dashboard shows, so that they exist (at 0) from the start.
-        for reason in ("bottom", "timeout", "lost", "bounds", "driver", "consistency", "latched", "refused"):
-            self.zeroed.labels(reason)
+        for kind in FaultKind:
+            self.zeroed.labels(kind.value)
         for phase in ("enc", "round_trip", "dec", "pre"):
             self.phase.labels(phase)
-        self._misses_seen = 0
 
     @classmethod
     def serve(cls, cfg: dict, key_bits: int = 0, controller: str = "") -> "DaemonMetrics":
@@ -69,30 +74,36 @@ class DaemonMetrics:
         log.info("daemon metrics on http://%s:%d/metrics", cfg["metrics"]["address"], cfg["metrics"]["daemon_port"])
         return m
 
-    def cycle_done(self, row: dict, deadline_misses: int) -> None:
-        """Called once per cycle from the loop with its log record."""
+    def cycle_done(self, rec) -> None:
+        """Called once per cycle from the loop with its `CycleRecord`."""
         self.cycles.inc()
-        self.cycle.observe(row["cycle_ms"] / 1e3)
-        self.latency.observe(row["latency_ms"] / 1e3)
+        if rec.cycle_ms is not None:
+            self.cycle.observe(rec.cycle_ms / 1e3)
+        if rec.latency_ms is not None:
+            self.latency.observe(rec.latency_ms / 1e3)
         for key, phase in (("enc_ms", "enc"), ("wait_u_ms", "round_trip"), ("dec_ms", "dec"), ("pre_ms", "pre")):
-            v = row.get(key)
+            v = getattr(rec, key)
             if v is not None:
                 self.phase.labels(phase).observe(v / 1e3)
-        if deadline_misses > self._misses_seen:
-            self.misses.inc(deadline_misses - self._misses_seen)
-            self._misses_seen = deadline_misses
-        if row["zeroed"]:
-            self.zeroed.labels((row["fault"] or "unknown").split(":")[0]).inc()
-        for item in row["bottoms"].split():
-            comp, _, where = item.partition("@")
-            self.detections.labels(where, comp).inc()
+        if rec.timed_out:
+            self.misses.inc()
+        if rec.saturated:
+            self.saturated.inc()
+        if rec.faults:
+            self.zeroed.labels(rec.fault.kind.value).inc()
+            ms = rec.fault_to_zero_ms
+            if ms is not None:
+                self.fault_to_zero.observe(max(0.0, ms) / 1e3)
+        for c in rec.bottoms:
+            self.detections.labels(c.where, f"{c.i}.{c.j}.{c.theta}").inc()
         for gauge, key in ((self.r, "r_m"), (self.y, "y_m"), (self.e, "e_m"), (self.u, "u_a"), (self.dhat, "dhat_a")):
-            v = row.get(key)
+            v = getattr(rec, key)
             if v is not None and not math.isnan(v):
                 gauge.set(v)
 
     def overrun(self, skipped: int) -> None:
         self.overruns.inc()
+        self.misses.inc(skipped)
 
 
 class ControllerMetrics:

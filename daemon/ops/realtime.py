@@ -99,3 +99,15 @@ def unfreeze_gc(enabled: bool) -> None:
     if enabled:
         gc.unfreeze()
         gc.enable()
+
+
+class MonotonicClock:
+    """The loop's clock: CLOCK_MONOTONIC seconds, and absolute-deadline sleeps that spin the
+    last ``spin_s`` (see `spins`).  `control.simulate.VirtualClock` has the same interface."""
+
+    def __init__(self, spin_s: float = 0.0):
+        self.spin_s = spin_s
+        self.now = time.monotonic
+
+    def sleep_until(self, deadline: float) -> None:
+        sleep_until(deadline, self.spin_s, self.now)

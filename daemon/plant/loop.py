@@ -1,54 +1,58 @@
 """The plant-side loop: a fixed-period scheduler around the encrypted controller.
 
 Of ξ(t) = [x̌(t); r(t); y(t)] only y(t) is new at the sampling instant: x̌(t) was decrypted in
-the previous cycle and r(t) is a known schedule.  So each product Φ_ij ξ_j with j < n is
-evaluated ahead, and only the y column runs between reading the encoder and writing the DA:
+the previous cycle and r(t) is a known schedule.  So the products of the known columns are
+evaluated ahead ("pre-evaluation"), and only the y column runs between encoder and DA.  One cycle,
+at t_k = t_0 + k T_s (absolute deadline on the loop's clock), is five stages:
 
-  at t_k = t_0 + k T_s (absolute deadline, CLOCK_MONOTONIC):
-    1. read y (m) from the driver
-    2. Enc(ȳ) (2 Enc), send EVAL for column n (seq 2k+1), u row first
-    3. receive the u-row part by t_k + reply_deadline; Dec of 2 products; ǔ = Dcd(pre_u + new)
-    4. write the current: ǔ, or exactly 0 A on any fault       ← sensor-to-actuator ends here
-    5. receive the state rows of column n; Dec; x̌(t+1) = Dcd(pre + new), or x̌ held on a fault
-       (a fault found here writes 0 A at once)
-  then, still inside the period ("pre" phase, for cycle k+1):
-    6. Enc of [x̌(t+1); r(t+1)], send EVAL for columns 1…n−1 (seq 2k+2), receive all rows,
-       Dec+ into exact partial sums (`DecPlusResult.acc`) kept for step 3 and 5 of cycle k+1
-    7. prepare the next period's randomizers; hand the record to the log thread
+    sense        read y (m); check ξ against its bounds; take over the pre-evaluation done for
+                 this cycle in the previous period (its fault, if any, is this cycle's)
+    exchange     Enc(ȳ), EVAL of the y column, u row first; each reply part is decrypted and
+                 checked (⊥, consistency) as it arrives
+    actuate      on the u row, by t_k + reply_deadline_s: ǔ = Dcd(pre + new), saturated to the
+                 driver's current limit, written to the DA          ← sensor-to-actuator ends here
+    update       the state rows, by t_k + state_deadline_s: x̌(t+1) = Dcd(pre + new), with
+                 anti-windup when ǔ was saturated
+    prepare      the pre-evaluation for cycle k+1 (Enc of [x̌(t+1); r(t+1)], EVAL, Dec+ into
+                 exact partial sums), the next period's randomizers; the record goes to the log
 
-The sums are exact integers, so splitting the columns changes nothing in ψ̌ (tests compare with
-the single-request oracle).  Every ⊥, from either phase, counts against cycle k+1's output.
+**One fault path.**  A fault is a `Fault` value (record.py).  Every stage reports it through
+`_Output.fail`, which writes exactly 0 A *at that instant* (if the cycle has not already written
+0 A for an earlier fault) and from then on refuses any non-zero current for the cycle.  So a
+⊥ found in a state row after actuation, a connection lost after the u row, or state rows withheld
+until the state deadline all zero the DA the moment they are known — never later than that
+cycle's state deadline.  A fault of the pre-evaluation for cycle k+1, found after cycle k wrote
+a valid current, belongs to cycle k+1 and zeroes at its sample.  A faulted cycle holds x̌.
 
-Faults (each forces 0 A for the cycle and holds x̌; the reason is logged):
-    bottom      ⊥ in any component, from Eval (reported by the controller) or from Dec
-    timeout     a reply missed its deadline
-    lost        no connection to the controller (reconnected with back-off meanwhile)
-    refused     the controller answered with an error
-    bounds      ξ, a decoded x̌(t+1) or ǔ outside the configured bounds (treated like ⊥)
-    driver      the driver raised
-    consistency the plant-side check Dec(Ψ̄) = Φ̄·ξ̄ failed (optional, see `consistency.py`)
-    latched     policy 'latch': held at 0 A since an earlier fault, until re-armed (SIGUSR1)
+**Saturation is not a fault.**  A ǔ with valid tags beyond the driver's current limit is clamped
+and recorded as saturated, with anti-windup (`ControllerDesign.anti_windup`).  A ǔ beyond
+``crypto.u_bound_amperes`` (wider than the limit) is a decoding sanity fault, like ⊥.
 
-A cycle that ends after t_{k+1} is an overrun: 0 A is written at once (the cycle's current has
-outlived its period), each skipped period counts as a deadline miss, and the schedule goes on at
-the next future deadline rather than running the missed cycles back to back.  So
-``deadline_misses`` = replies later than their deadline + periods skipped after overruns.
+**Recovery.**  Under ``on_fault: resume`` the loop tracks again on the next valid reply.  If the
+held state itself keeps failing its bounds (``daemon.reinit_after_cycles`` consecutive cycles),
+x̌ is re-initialised from the measurement (`ControllerDesign.initial_state`) — never in answer to
+⊥ or a consistency failure: an attacked window stays at 0 A to its end.  Under ``latch`` the
+first fault latches 0 A until SIGUSR1 (`rearm`), which clears every held fault and restarts x̌
+from the measurement.
+
+An overrun (a cycle that ends after t_{k+1}) writes 0 A at once, counts every skipped period,
+and the schedule goes on at the next future deadline rather than bursting.
 """
 from __future__ import annotations
 
 import logging
 import math
 import signal
-import time
 
 import numpy as np
 
-from khe_stage.daemon.net import protocol
-from khe_stage.daemon.ops import realtime
-from khe_stage.daemon.ops.cyclelog import CycleLog, summarize
 from khe_stage.daemon.encrypted.engines import PlantCrypto
 from khe_stage.daemon.encrypted.matrix import DecPlusResult
+from khe_stage.daemon.net import protocol
 from khe_stage.daemon.net.client import ControllerClient, ControllerRefused, ControllerUnavailable, ReplyTimeout
+from khe_stage.daemon.ops import realtime
+from khe_stage.daemon.plant.record import Component, CycleRecord, Fault, FaultKind, Phase
+from khe_stage.daemon.plant.stats import RunStats
 
 log = logging.getLogger("khe_stage.daemon")
 
@@ -56,6 +60,8 @@ log = logging.getLogger("khe_stage.daemon")
 # SEQ_BASE + 2k + 1; the numbers below SEQ_BASE are warm-up exchanges before the clock starts.
 SEQ_BASE = 8
 WARMUP_EXCHANGES = SEQ_BASE - 1
+# The pre-evaluation for cycle k+1 must be complete by this fraction of cycle k's period.
+PRE_DEADLINE_FRACTION = 0.95
 
 
 def cycle_of_seq(seq: int) -> int | None:
@@ -63,70 +69,149 @@ def cycle_of_seq(seq: int) -> int | None:
     return None if seq < SEQ_BASE else (seq - SEQ_BASE) // 2
 
 
+class Detection:
+    """What the loop makes of a ⊥: a fault (0 A).  The only other policy, for the paper's
+    'detection ignored' runs, is injected from tools/ (`tools.unchecked.IgnoreDetection`)."""
+
+    ignores = False
+
+    def row_sum(self, crypto, ex: "Exchange", i: int):
+        """Row i's exact Dec+ accumulator in this exchange, or None where it failed."""
+        return ex.acc.get(i)
+
+
+class Exchange:
+    """What one EVAL exchange brought back: per-row exact sums, ⊥s, timings, and its fault."""
+
+    def __init__(self, cols: list[int], k: int | None = None):
+        self.cols = cols
+        self.k = k
+        self.fault: Fault | None = None
+        self.acc: dict = {}  # row -> exact Σ (ζ/3)_L z, or None if any product failed
+        self.rows: dict = {}  # row -> [(ct or ⊥, ct or ⊥)] (kept for the unchecked experiment path)
+        self.plains: dict = {}  # (row, j, θ) -> decrypted product (for the consistency check)
+        self.bottoms: set = set()  # {Component}: Eval's reports and Dec's own findings
+        self.forced: dict = {}  # EXPERIMENT ONLY: products computed although Eval said ⊥
+        self.enc_xi = None
+        self.xi_plain = None
+        self.enc_ms = self.wait_ms = self.dec_ms = 0.0
+
+    def absorb(self, part: protocol.Part, res: DecPlusResult) -> set:
+        """Take in one reply part and its Dec+; return the components it newly found ⊥."""
+        before = set(self.bottoms)
+        self.bottoms.update(Component(i, j, t, "eval") for i, j, t in part.eval_bottoms)
+        evals = {(c.i, c.j, c.theta) for c in self.bottoms if c.where == "eval"}
+        self.bottoms.update(Component(i, j, t, w) for i, j, t, w in res.bottoms if w != "eval" and (i, j, t) not in evals)
+        self.forced.update(part.computed_anyway)
+        self.rows.update(part.rows)
+        self.acc.update(res.acc)
+        self.plains.update(res.plains)
+        return self.bottoms - before
+
+
+class _Output:
+    """The DA of one cycle.  `fail` is the one way into a fault: it writes 0 A at once."""
+
+    def __init__(self, loop: "PlantLoop", rec: CycleRecord):
+        self.loop, self.rec = loop, rec
+
+    def _write(self, amperes: float):
+        try:
+            self.loop.driver.write_current_a(amperes)
+            applied, error = amperes, None
+        except Exception as exc:  # the driver base class has already tried to write 0 A
+            applied, error = 0.0, exc
+        now = self.loop.now()
+        rec = self.rec
+        if rec.first_write_at is None:
+            rec.first_write_at, rec.first_write_a = now, applied
+        rec.u_a = applied
+        return now, error
+
+    def write(self, amperes: float, phase: Phase) -> None:
+        """Write a valid current; after a fault in this cycle only 0 A is ever written."""
+        _, error = self._write(0.0 if self.rec.faults else amperes)
+        if error is not None:
+            self.fail(Fault(FaultKind.DRIVER, phase, detail=f"write failed: {error}", known_at=self.loop.now()))
+
+    def fail(self, fault: Fault) -> None:
+        rec = self.rec
+        first = not rec.faults
+        rec.faults.append(fault)
+        if first:
+            t, error = self._write(0.0)
+            rec.zero_write_at = t
+            if error is not None:
+                log.error("driver: could not write 0 A: %s", error)
+                rec.faults.append(Fault(FaultKind.DRIVER, fault.phase, detail=f"0 A write failed: {error}", known_at=t))
+
+
 class PlantLoop:
-    def __init__(self, cfg: dict, driver, pk, skd, design, reference, xi_bounds, *, cyclelog: CycleLog | None = None,
-                 metrics=None, notifier=None, consistency=None, clock=time.monotonic):
+    def __init__(self, cfg: dict, driver, pk, skd, design, reference, xi_bounds, *, link=None, clock=None,
+                 cyclelog=None, metrics=None, notifier=None, consistency=None, detection: Detection | None = None):
+        c, d = cfg["controller"], cfg["daemon"]
         self.cfg = cfg
-        c = cfg["controller"]
-        d = cfg["daemon"]
         self.Ts = c["Ts"]
         self.driver = driver
         self.design = design
         self.Phi = design.Phi
         self.m, self.n = self.Phi.shape
         self.u_row = design.u_row
-        self.rows_order = [self.u_row] + [i for i in range(self.m) if i != self.u_row]
+        self.state_rows = [i for i in range(self.m) if i != self.u_row]
+        self.rows_order = [self.u_row] + self.state_rows
         self.reference = reference
         self.xi_bounds = list(xi_bounds)
         self.u_bound = cfg["crypto"]["u_bound_amperes"]
+        self.u_limit = float(getattr(driver, "max_current_a", math.inf))
         self.crypto = PlantCrypto(pk, skd, cfg["crypto"]["gamma_phi"], cfg["crypto"]["gamma_xi"], self.n)
         self.width = pk.width
         rt = d["realtime"]
-        self.spin_s = rt["spin_before_deadline_s"] if realtime.spins(rt) else 0.0
-        self.client = ControllerClient(
-            cfg["transport"]["address"], protocol.Hello(pk.width, self.m, self.n, pk.fingerprint()), cfg["transport"]["max_frame_bytes"],
-            spin=realtime.spins(rt),
+        self.clock = clock or realtime.MonotonicClock(rt["spin_before_deadline_s"] if realtime.spins(rt) else 0.0)
+        self.now = self.clock.now
+        self.link = link or ControllerClient(
+            cfg["transport"]["address"], protocol.Hello(pk.width, self.m, self.n, pk.fingerprint()),
+            cfg["transport"]["max_frame_bytes"], spin=realtime.spins(rt),
         )
         self.reply_deadline = d["reply_deadline_s"]
-        self.state_deadline = 0.95 * self.Ts
+        self.state_deadline = d["state_deadline_s"]
         self.latch_policy = d["on_fault"] == "latch"
-        self.ignore_detection = bool((cfg.get("experiment") or {}).get("ignore_detection"))
+        self.reinit_after = d["reinit_after_cycles"]
+        self.detection = detection or Detection()
         self.backoff0, self.backoff_max = d["reconnect_initial_s"], d["reconnect_max_s"]
         self.cyclelog = cyclelog
         self.metrics = metrics
         self.notifier = notifier
         self.consistency = consistency
-        self.clock = clock
         self.x_check = np.zeros(design.n_state)  # x̌(0) = 0: e(−1) = w(−1) = 0, x̂ = 0, d̂ = 0
         self.latched = False
-        self.deadline_misses = 0
-        self.overruns = 0
-        self.skipped_periods = 0
+        self.stats = RunStats(self.Ts, on_episode_start=self._episode_started, on_episode_end=self._episode_ended)
+        self._bounds_run = 0  # consecutive cycles in which the held state failed its bounds
+        self._reinit_pending = False
         self._backoff = self.backoff0
         self._next_connect = 0.0
         self._stop = False
-        self.dhat_index = 4 if design.kind == "dob_pid" else None
-        self.pre: Phase | None = None
+        self.pre: Exchange | None = None
 
     # ---- control from outside -----------------------------------------------------------------
     def stop(self, *_):
         self._stop = True
 
     def rearm(self, *_):
-        """Operator re-arm after a latched fault (SIGUSR1)."""
-        if self.latched:
-            log.warning("re-armed by operator")
+        """Operator re-arm (SIGUSR1): clears every held fault and restarts x̌ from the measurement."""
+        log.warning("re-armed by operator%s", " (was latched)" if self.latched else "")
         self.latched = False
+        self._bounds_run = 0
+        self._reinit_pending = True
 
     # ---- connection ---------------------------------------------------------------------------
     def _ensure_connected(self, now: float, budget_s: float) -> bool:
-        if self.client.connected:
+        if self.link.connected:
             return True
         if now < self._next_connect:
             return False
         try:
-            self.client.connect(now + budget_s)
-            log.info("connected to controller at %s", self.client.address)
+            self.link.connect(now + budget_s)
+            log.info("connected to controller at %s", self.link.address)
             self._backoff = self.backoff0
             return True
         except ControllerUnavailable as exc:
@@ -135,230 +220,271 @@ class PlantLoop:
             self._backoff = min(2 * self._backoff, self.backoff_max)
             return False
 
-    def _lost(self, why: str) -> str:
+    def _lost(self, why: str) -> None:
         log.warning("controller connection lost: %s", why)
-        self.client.close()
-        self._next_connect = self.clock() + self._backoff
-        return f"lost:{why}"
+        self.link.close()
+        self._next_connect = self.now() + self._backoff
 
-    # ---- one cycle ------------------------------------------------------------------------
-    def _in_bounds(self, values, bounds) -> int | None:
-        for j, (v, b) in enumerate(zip(values, bounds)):
-            if not (abs(v) <= b):  # also catches NaN
-                return j
-        return None
+    # ---- one exchange ---------------------------------------------------------------------------
+    def _exchange(self, seq: int, cols: list, values, first_deadline: float, last_deadline: float, phase_of,
+                  on_part=None, after_send=None) -> Exchange:
+        """One EVAL for the given columns: Enc, send, then every part as it comes, Dec+.
 
-    def _exchange(self, seq: int, cols: list, values, first_deadline: float, last_deadline: float, on_first=None, after_send=None):
-        """One EVAL for the given columns: Enc, send, receive every part, Dec+.
-
-        Returns (fault or None, Phase).  ``on_first(phase)`` runs as soon as the first part (the
-        u row) is decrypted, before the remaining parts are read: that is where the loop actuates.
-        """
-        ph = Phase(cols)
-        t0 = self.clock()
-        enc_xi = self.crypto.encrypt_xi(values)
-        ph.xi_plain = self.crypto.last_plain
-        ph.enc_xi = enc_xi
-        ph.enc_ms = 1e3 * (self.clock() - t0)
+        ``on_part(ex, part)`` runs after each part is decrypted (the y column checks and actuates
+        there); ``phase_of(ex)`` names the phase a link fault falls in.  A link fault ends the
+        exchange and is left in ``ex.fault`` (a missed reply is known at its deadline)."""
+        ex = Exchange(cols)
+        t0 = self.now()
+        ex.enc_xi = self.crypto.encrypt_xi(values)
+        ex.xi_plain = self.crypto.last_plain
+        ex.enc_ms = 1e3 * (self.now() - t0)
+        deadline = first_deadline
         try:
-            self.client.send_eval(seq, self.rows_order, cols, enc_xi, self.width)
+            self.link.send_eval(seq, self.rows_order, cols, ex.enc_xi, self.width)
             if after_send is not None:
-                after_send()  # own work that overlaps the controller's (the reply is not needed for it)
-            deadline = first_deadline
+                after_send()  # own work that overlaps the controller's
             while True:
-                t1 = self.clock()
-                part = self.client.read_part(seq, deadline, len(cols), self.width)
-                t2 = self.clock()
-                ph.wait_ms += 1e3 * (t2 - t1)
-                ph.eval_bottoms.update(part.eval_bottoms)
-                ph.forced.update(part.computed_anyway)
+                t1 = self.now()
+                part = self.link.read_part(seq, deadline, len(cols), self.width)
+                t2 = self.now()
+                ex.wait_ms += 1e3 * (t2 - t1)
                 res = self.crypto.dec_plus(part.rows, cols)
-                ph.dec_ms += 1e3 * (self.clock() - t2)
-                ph.rows.update(part.rows)
-                ph.absorb(res)
-                if on_first is not None and self.u_row in ph.acc:
-                    on_first(ph)
-                    on_first = None
-                if part.last or len(ph.acc) == self.m:
-                    return None, ph
-                deadline = last_deadline
+                ex.dec_ms += 1e3 * (self.now() - t2)
+                new_bottoms = ex.absorb(part, res)
+                if on_part is not None:
+                    on_part(ex, part, new_bottoms)
+                if self.u_row in ex.acc:
+                    deadline = last_deadline
+                if part.last or len(ex.acc) == self.m:
+                    break
+            missing = [i for i in self.rows_order if i not in ex.acc]
+            if missing:
+                ex.fault = Fault(FaultKind.REFUSED, phase_of(ex), detail=f"reply ended without rows {missing}", known_at=self.now())
         except ReplyTimeout:
-            return "timeout", ph
+            ex.fault = Fault(FaultKind.TIMEOUT, phase_of(ex), detail=f"no reply by {1e3 * (deadline - t0):.2f} ms", known_at=deadline)
         except ControllerUnavailable as exc:
-            return self._lost(str(exc)), ph
+            self._lost(str(exc))
+            ex.fault = Fault(FaultKind.LOST, phase_of(ex), detail=str(exc), known_at=self.now())
         except (ControllerRefused, protocol.ProtocolError) as exc:
-            return f"refused:{exc}", ph
+            if isinstance(exc, protocol.ProtocolError):
+                self._lost(f"broken reply: {exc}")  # framing can no longer be trusted
+            ex.fault = Fault(FaultKind.REFUSED, phase_of(ex), detail=str(exc), known_at=self.now())
+        return ex
 
-    def _combine(self, pre: "Phase", main: "Phase", i: int):
-        """ψ̌_i from the two phases' exact sums; None where either failed."""
-        if self.ignore_detection and (pre.bottoms() or main.bottoms()):
-            from khe_stage.tools.unchecked import dec_plus_unchecked
+    def _check_rows(self, ex: Exchange, rows, new_bottoms: set, phase: Phase) -> list[Fault]:
+        """Faults of some freshly decrypted rows: ⊥ anywhere, or a failed consistency check."""
+        faults = []
+        if new_bottoms and not self.detection.ignores:
+            faults.append(Fault(FaultKind.BOTTOM, phase, tuple(sorted(new_bottoms, key=_order)), known_at=self.now()))
+        if self.consistency is not None:
+            failed = self.consistency.check(ex, rows)
+            if failed:
+                ex.bottoms.update(failed)
+                faults.append(Fault(FaultKind.CONSISTENCY, phase, tuple(sorted(failed, key=_order)), known_at=self.now()))
+        return faults
 
-            a = dec_plus_unchecked(self.crypto, {i: pre.rows[i]}, _only_row(pre.forced, i))[i]
-            b = dec_plus_unchecked(self.crypto, {i: main.rows[i]}, _only_row(main.forced, i))[i]
-            return self.crypto.value(a + b)
-        a, b = pre.acc.get(i), main.acc.get(i)
+    def _row_value(self, pre: Exchange, main: Exchange, i: int) -> float | None:
+        """ψ̌_i from the two exchanges' exact sums; None where either failed."""
+        a, b = self.detection.row_sum(self.crypto, pre, i), self.detection.row_sum(self.crypto, main, i)
         return None if a is None or b is None else self.crypto.value(a + b)
 
-    def _check(self, pre: "Phase", main: "Phase", rows) -> str | None:
-        """Fault of a set of rows: ⊥ anywhere, or a failed consistency check."""
-        if pre.bottoms() or main.bottoms():
-            return None if self.ignore_detection else "bottom"
-        if self.consistency is not None:
-            failed = self.consistency.check(pre, rows) + self.consistency.check(main, rows)
-            if failed:
-                main.consistency_failures.extend(failed)
-                return "consistency"
-        return None
+    # ---- one cycle -------------------------------------------------------------------------------
+    def cycle(self, k: int, t_sched: float) -> CycleRecord:
+        t0 = self.now()
+        rec = CycleRecord(k, t_sched, k * self.Ts, start_jitter_ms=1e3 * (t0 - t_sched))
+        out = _Output(self, rec)
+        pre, self.pre = self.pre, None
+        xi = self._sense(rec, out, pre)
+        main = None
+        if not rec.faults:
+            main = self._exchange_y(rec, out, pre, xi, t_sched)
+        if rec.first_write_at is None:  # nothing wrote: cannot happen, but never leave the DA as it was
+            out.fail(Fault(FaultKind.REFUSED, Phase.U_ROW, detail="the cycle produced no current", known_at=self.now()))
+        if not rec.faults:
+            self._update(rec, out, pre, main, xi)
+        self._after_fault(rec, xi)
+        rec.bottoms = tuple(sorted((pre.bottoms if pre else set()) | (main.bottoms if main else set()), key=_order))
+        rec.ignored = self.detection.ignores and bool(rec.bottoms)
+        rec.dhat_a = float(self.x_check[self.design.dhat_index]) if self.design.dhat_index is not None else math.nan
+        # ---- prepare the next cycle ----
+        t_pre = self.now()
+        self.pre = self._pre_phase(k + 1, t_sched)
+        rec.pre_ms = 1e3 * (self.now() - t_pre)
+        rec.pre_wait_ms, rec.pre_dec_ms = self.pre.wait_ms, self.pre.dec_ms
+        self.crypto.refill()  # a no-op unless the pre-evaluation could not run
+        rec.cycle_ms = 1e3 * (self.now() - t0)
+        return rec
 
-    def cycle(self, k: int, t_sched: float) -> dict:
-        t0 = self.clock()
-        t_s = k * self.Ts
-        row = {"k": k, "t_s": t_s, "start_jitter_ms": 1e3 * (t0 - t_sched)}
-        fault = None
-        r = self.reference(t_s)
+    def _sense(self, rec: CycleRecord, out: _Output, pre: Exchange | None):
+        """Read y, build ξ, and take over the pre-evaluation; any fault zeroes now."""
+        r = rec.r_m = self.reference(rec.t_s)
         try:
             y = self.driver.read_position_m()
-            reported = self.driver.faults()  # e.g. a drive's fault state, an end stop
-            if reported:
-                fault = "driver:" + "; ".join(reported)
+            reported = self.driver.faults()
         except Exception as exc:
-            y = math.nan
-            fault = f"driver:{exc}"
-        row.update(r_m=r, y_m=y, e_m=r - y)
+            y, reported = math.nan, []
+            out.fail(Fault(FaultKind.DRIVER, Phase.SENSE, detail=f"read failed: {exc}", known_at=self.now()))
+        for f in reported:
+            out.fail(Fault(FaultKind.DRIVER, Phase.SENSE, detail=str(f), known_at=self.now()))
+        rec.y_m = y
         xi = np.concatenate([self.x_check, [r, y]])
-        pre, self.pre = self.pre, None
-        if fault is None:
-            bad = self._in_bounds(xi, self.xi_bounds)
-            if bad is not None:
-                fault = f"bounds:xi_{bad + 1}={xi[bad]:.6g}"
-        if fault is None and (pre is None or pre.k != k or pre.fault):
-            fault = pre.fault if pre is not None and pre.fault else "lost:no pre-evaluation"
-        if fault is None and not self.client.connected:
-            fault = "lost:not connected"
-        u_check = math.nan
-        main = None
-        acted = {"u": 0.0, "t": None}
+        rec.u_plain_a = float(self.Phi[self.u_row] @ xi) if not math.isnan(y) else math.nan
+        if not rec.faults:
+            for j, (v, b) in enumerate(zip(xi, self.xi_bounds)):
+                if not abs(v) <= b:  # also catches NaN
+                    out.fail(Fault(FaultKind.BOUNDS, Phase.SENSE, detail=f"|ξ_{j + 1}| = |{v:.6g}| > {b:g} ({self.design.xi_names[j]})",
+                                   known_at=self.now()))
+                    break
+        if self.latched:
+            out.fail(Fault(FaultKind.LATCHED, Phase.SENSE, detail="held at 0 A until re-armed (SIGUSR1)", known_at=self.now()))
+        if pre is None or pre.k != rec.k:
+            out.fail(Fault(FaultKind.LOST, Phase.PRE, detail="no pre-evaluation for this cycle", known_at=self.now()))
+        elif pre.fault is not None:
+            out.fail(pre.fault.with_known_at(self.now()))  # found last period; it zeroes at this sample
+        elif not self.link.connected:
+            out.fail(Fault(FaultKind.LOST, Phase.SENSE, detail="not connected", known_at=self.now()))
+        return xi
 
-        def actuate(ph):
-            nonlocal fault, u_check
-            f = self._check(pre, ph, [self.u_row])
-            u_val = self._combine(pre, ph, self.u_row)
-            if u_val is not None:
-                u_check = u_val
-            if f is None and (u_val is None or not abs(u_val) <= self.u_bound):
-                f = f"bounds:u={u_val}"
-            if f is None and self.latched:
-                f = "latched"
-            fault = fault or f
-            self._write(0.0 if fault else u_check, acted)
+    def _exchange_y(self, rec: CycleRecord, out: _Output, pre: Exchange, xi, t_sched: float) -> Exchange:
+        """The y column: every part checked as it arrives; the u row actuates."""
+        actuated = []
 
-        if fault is None:
-            f, main = self._exchange(SEQ_BASE + 2 * k + 1, [self.n - 1], [y], t_sched + self.reply_deadline,
-                                     t_sched + self.state_deadline, on_first=actuate)
-            if f is not None:
-                fault = fault or (f + (":u row" if acted["t"] is None else ":state rows"))
-                if f == "timeout":
-                    self.deadline_misses += 1
-            row["enc_ms"], row["wait_u_ms"], row["dec_ms"] = main.enc_ms, main.wait_ms, main.dec_ms
-            row["enc_y1"], row["enc_y2"] = int(main.enc_xi[0][0].eps), int(main.enc_xi[0][1].eps)
-        if acted["t"] is None:
-            self._write(0.0, acted)  # never actuated: a fault before the u row → 0 A
-        if acted.get("error"):
-            fault = fault or f"driver:{acted['error']}"
-        row["latency_ms"] = 1e3 * (acted["t"] - t0)
-        # ---- after actuation: the state rows, then the next cycle's known columns ----------------
-        if fault is None:
-            state_rows = [i for i in range(self.m) if i != self.u_row]
-            f = self._check(pre, main, state_rows)
-            new_x = np.array([self._combine(pre, main, i) if f is None else np.nan for i in state_rows], dtype=float)
-            if f is None:
-                bad = self._in_bounds(new_x, self.xi_bounds[: len(new_x)])
-                if bad is not None:
-                    f = f"bounds:x_{bad + 1}={new_x[bad]:.6g}"
-            if f is not None:
-                fault = f
-                self._write(0.0, acted)  # a fault found after actuation: 0 A now
-            else:
-                self.x_check = new_x
-        bottoms = sorted((pre.bottoms() if pre else set()) | (main.bottoms() if main else set())
-                         | ({(i, j, t, "consistency") for i, j, t in main.consistency_failures} if main else set()))
-        if fault is not None and self.latch_policy and not fault.startswith("latched") and not self.ignore_detection:
+        def phase_of(ex):
+            return Phase.STATE_ROWS if actuated else Phase.U_ROW
+
+        def on_part(ex, part, new_bottoms):
+            phase = phase_of(ex)
+            for f in self._check_rows(ex, list(part.rows), new_bottoms, phase):
+                out.fail(f)
+            if self.u_row in part.rows and not actuated:
+                actuated.append(True)
+                self._actuate(rec, out, pre, ex)
+
+        yc = self.design.y_column
+        main = self._exchange(SEQ_BASE + 2 * rec.k + 1, [yc], [xi[yc]], t_sched + self.reply_deadline,
+                              t_sched + self.state_deadline, phase_of, on_part=on_part)
+        if main.fault is not None:
+            out.fail(main.fault)
+        rec.enc_ms, rec.wait_u_ms, rec.dec_ms = main.enc_ms, main.wait_ms, main.dec_ms
+        rec.enc_y1, rec.enc_y2 = int(main.enc_xi[0][0].eps), int(main.enc_xi[0][1].eps)
+        return main
+
+    def _actuate(self, rec: CycleRecord, out: _Output, pre: Exchange, main: Exchange) -> None:
+        u = self._row_value(pre, main, self.u_row)
+        rec.u_check_a = math.nan if u is None else u
+        if rec.faults:
+            return  # already at 0 A
+        if u is None or not abs(u) <= self.u_bound:
+            out.fail(Fault(FaultKind.BOUNDS, Phase.U_ROW, detail=f"|ǔ| = |{u}| A > u_bound_amperes {self.u_bound:g} A", known_at=self.now()))
+            return
+        u_applied = min(self.u_limit, max(-self.u_limit, u))
+        rec.saturated = u_applied != u
+        out.write(u_applied, Phase.U_ROW)
+
+    def _update(self, rec: CycleRecord, out: _Output, pre: Exchange, main: Exchange, xi) -> None:
+        """x̌(t+1) from the state rows (all decrypted and checked by now)."""
+        values = [self._row_value(pre, main, i) for i in self.state_rows]
+        new_x = np.array([math.nan if v is None else v for v in values], dtype=float)
+        for j, (v, b) in enumerate(zip(new_x, self.xi_bounds)):
+            if not abs(v) <= b:
+                out.fail(Fault(FaultKind.BOUNDS, Phase.UPDATE, detail=f"|x̌_{j + 1}(t+1)| = |{v:.6g}| > {b:g} ({self.design.xi_names[j]})",
+                               known_at=self.now()))
+                return
+        if rec.saturated:
+            new_x = self.design.anti_windup(new_x, xi, rec.u_check_a, rec.u_a)
+        self.x_check = new_x
+
+    def _after_fault(self, rec: CycleRecord, xi) -> None:
+        """Latch, or count the held state's own failures and re-initialise it (docstring)."""
+        f = rec.fault
+        if f is None:
+            self._bounds_run = 0
+        elif f.kind is FaultKind.BOUNDS and (f.phase is not Phase.SENSE or self._state_bound_failed(xi)):
+            self._bounds_run += 1  # the held x̌ itself is out of range (not y, not r)
+        elif f.kind in (FaultKind.BOTTOM, FaultKind.CONSISTENCY):
+            self._bounds_run = 0  # an attack: never re-initialise in answer to it
+        if f is not None and self.latch_policy and not self.latched and f.kind is not FaultKind.LATCHED:
             self.latched = True
-        t_pre = self.clock()
-        self.pre = self._pre_phase(k + 1, t_sched)
-        row["pre_ms"] = 1e3 * (self.clock() - t_pre)
-        row["pre_wait_ms"], row["pre_dec_ms"] = self.pre.wait_ms, self.pre.dec_ms
-        self.crypto.refill()  # a no-op unless the pre-evaluation could not run
-        row.update(
-            u_a=acted["u"],
-            u_check_a=u_check,
-            u_plain_a=float(self.Phi[self.u_row] @ xi),
-            dhat_a=float(self.x_check[self.dhat_index]) if self.dhat_index is not None else math.nan,
-            zeroed=fault is not None,
-            fault=fault or "",
-            ignored=self.ignore_detection and bool(bottoms),
-            bottoms=" ".join(f"{i}.{j}.{t}@{w}" for i, j, t, w in bottoms),
-            cycle_ms=1e3 * (self.clock() - t0),
-        )
-        return row
+            log.warning("latched at 0 A after %s; SIGUSR1 re-arms", f)
+        if self._reinit_pending or (not self.latch_policy and self.reinit_after and self._bounds_run >= self.reinit_after):
+            if not math.isnan(rec.y_m):
+                self.x_check = self.design.initial_state(rec.r_m, rec.y_m)
+                rec.reinitialised = True
+                self._bounds_run = 0
+                self._reinit_pending = False
+                log.warning("controller state re-initialised from the measurement (y = %.6g m)", rec.y_m)
 
-    def _write(self, amperes: float, acted: dict) -> None:
-        try:
-            self.driver.write_current_a(amperes)
-            acted["u"] = amperes
-        except Exception as exc:  # the driver base class has already tried to write 0 A
-            log.error("driver write failed: %s", exc)
-            acted["u"] = 0.0
-            acted["error"] = str(exc)
-        if acted["t"] is None:
-            acted["t"] = self.clock()
+    def _state_bound_failed(self, xi) -> bool:
+        n = self.design.n_state
+        return any(not abs(v) <= b for v, b in zip(xi[:n], self.xi_bounds[:n]))
 
-    def _pre_phase(self, k: int, t_sched: float, seq: int | None = None) -> "Phase":
+    def _pre_phase(self, k: int, t_sched: float, seq: int | None = None) -> Exchange:
         """Evaluate the columns known before cycle k samples: x̌(t) and r(t)."""
-        cols = list(range(self.n - 1))
-        now = self.clock()
+        cols = self.design.known_columns
+        now = self.now()
         if not self._ensure_connected(now, max(1e-3, t_sched + 0.5 * self.Ts - now)):
-            ph = Phase(cols)
-            ph.k, ph.fault = k, "lost:not connected"
-            return ph
+            ex = Exchange(cols, k)
+            ex.fault = Fault(FaultKind.LOST, Phase.PRE, detail="not connected", known_at=now)
+            return ex
         values = list(self.x_check) + [self.reference(k * self.Ts)]
-        deadline = t_sched + self.state_deadline
+        deadline = t_sched + PRE_DEADLINE_FRACTION * self.Ts
         # The next period's Enc randomizers are prepared while the controller evaluates.
-        f, ph = self._exchange(SEQ_BASE + 2 * k if seq is None else seq, cols, values, deadline, deadline,
-                               after_send=self.crypto.refill)
-        ph.k = k
-        if f is not None:
-            ph.fault = f + ":pre-evaluation"
-            if f == "timeout":
-                self.deadline_misses += 1
-        return ph
+        ex = self._exchange(SEQ_BASE + 2 * k if seq is None else seq, cols, values, deadline, deadline,
+                            lambda ex: Phase.PRE, after_send=self.crypto.refill)
+        ex.k = k
+        if ex.fault is None:
+            faults = self._check_rows(ex, self.rows_order, set(ex.bottoms), Phase.PRE)
+            ex.fault = faults[0] if faults else None
+            if len(faults) > 1:  # ⊥ and a consistency failure together: name both
+                ex.fault = Fault(FaultKind.BOTTOM, Phase.PRE, faults[0].components + faults[1].components, known_at=faults[0].known_at)
+        return ex
+
+    # ---- the journal -------------------------------------------------------------------------
+    def _episode_started(self, ep) -> None:
+        what = f"{ep.kind.value}" + (f" {ep.component}" if ep.component else "")
+        log.warning("fault episode: %s from t = %.2f s (cycle %d)%s", what, ep.t_s, ep.first_k, " [detection ignored]" if ep.ignored else "")
+
+    def _episode_ended(self, ep) -> None:
+        what = f"{ep.kind.value}" + (f" {ep.component}" if ep.component else "")
+        log.info("fault episode ended: %s, %d cycles from t = %.2f s", what, ep.cycles, ep.t_s)
 
     # ---- the scheduler -----------------------------------------------------------------------
+    def _emit(self, rec: CycleRecord) -> None:
+        self.stats.add(rec)
+        if self.cyclelog is not None:
+            self.cyclelog.append(rec)
+        if self.metrics is not None:
+            self.metrics.cycle_done(rec)
+        if self.notifier is not None:
+            self.notifier.cycle_done(rec.k)
+
     def run(self, duration_s: float, connect_timeout_s: float = 10.0) -> dict:
         n_cycles = int(round(duration_s / self.Ts))
         rt = self.cfg["daemon"]["realtime"]
         refused = realtime.apply(rt)
         realtime.bound_gil_handover()
-        signal.signal(signal.SIGTERM, self.stop)
-        signal.signal(signal.SIGINT, self.stop)
-        signal.signal(signal.SIGUSR1, self.rearm)
-        give_up = self.clock() + connect_timeout_s
-        while not self.client.connected and self.clock() < give_up and not self._stop:
+        handlers = {}
+        try:
+            for sig, handler in ((signal.SIGTERM, self.stop), (signal.SIGINT, self.stop), (signal.SIGUSR1, self.rearm)):
+                handlers[sig] = signal.signal(sig, handler)
+        except ValueError:
+            pass  # not the main thread (a test driving the loop from a worker): no signals
+        give_up = self.now() + connect_timeout_s
+        while not self.link.connected and self.now() < give_up and not self._stop:
             self._next_connect = 0.0
-            if not self._ensure_connected(self.clock(), 0.5):
-                time.sleep(0.05)
+            if not self._ensure_connected(self.now(), 0.5):
+                self.clock.sleep_until(self.now() + 0.05)
         self._backoff = self.backoff0
         self.crypto.refill()
         self.driver.enable()
         # Warm-up: a few full exchanges before the clock starts, so that the first cycles do not
         # pay for cold caches and first-time allocations in either process.
         for seq in range(1, 1 + WARMUP_EXCHANGES):
-            if self.client.connected:
-                self._pre_phase(0, self.clock(), seq=seq)
+            if self.link.connected:
+                self._pre_phase(0, self.now(), seq=seq)
                 self.crypto.refill()
         realtime.freeze_gc(rt["gc_freeze"])  # its full collection must not eat into cycle 0
-        t_start = self.t_start = self.clock() + self.Ts
+        t_start = self.t_start = self.now() + self.Ts
         self.pre = self._pre_phase(0, t_start - self.Ts)
         self.crypto.refill()
         if self.notifier:
@@ -367,30 +493,24 @@ class PlantLoop:
         try:
             while k < n_cycles and not self._stop:
                 t_sched = t_start + k * self.Ts
-                realtime.sleep_until(t_sched, self.spin_s, self.clock)
-                row = self.cycle(k, t_sched)
-                if self.cyclelog is not None:
-                    self.cyclelog.append(row)
-                if self.metrics is not None:
-                    self.metrics.cycle_done(row, self.deadline_misses)
-                if self.notifier is not None:
-                    self.notifier.cycle_done(k)
-                end = self.clock()
+                self.clock.sleep_until(t_sched)
+                rec = self.cycle(k, t_sched)
                 next_k = k + 1
-                if end > t_start + next_k * self.Ts:
+                next_deadline = t_start + next_k * self.Ts
+                if self.now() > next_deadline:
                     # Overrun: the current written this cycle has outlived its period, so 0 A
                     # now (never a stale command); count every period whose sample is skipped,
                     # and go on at the next deadline still in the future rather than bursting.
-                    self._write(0.0, {"t": None})
-                    self.overruns += 1
-                    next_k = int(math.floor((end - t_start) / self.Ts)) + 1
-                    self.skipped_periods += next_k - k - 1
-                    self.deadline_misses += next_k - k - 1
+                    _Output(self, rec).fail(Fault(FaultKind.OVERRUN, Phase.SCHEDULE, detail="the cycle ended after the next period began",
+                                                  known_at=next_deadline))
+                    next_k = int(math.floor((self.now() - t_start) / self.Ts)) + 1
+                    self.stats.skipped(next_k - k - 1)
+                    if self.metrics is not None:
+                        self.metrics.overrun(next_k - k - 1)
                     # The pre-evaluation was for a skipped cycle: redo it in the time left
                     # before the next deadline (if that is too short, the next cycle is zeroed).
                     self.pre = self._pre_phase(next_k, t_start + (next_k - 1) * self.Ts)
-                    if self.metrics is not None:
-                        self.metrics.overrun(next_k - k - 1)
+                self._emit(rec)
                 k = next_k
         finally:
             try:
@@ -398,39 +518,16 @@ class PlantLoop:
             finally:
                 self.driver.disable()
                 realtime.unfreeze_gc(rt["gc_freeze"])
-                self.client.close()
-        rows = self.cyclelog.rows if self.cyclelog is not None else []
-        return summarize(rows, self.Ts, self.deadline_misses, self.overruns, skipped_periods=self.skipped_periods, extra=
-                         {"realtime_refused": refused, "key_bits": self.crypto.pk.bits, "controller": self.design.kind})
+                self.link.close()
+                self.stats.finish()
+                for sig, handler in handlers.items():
+                    signal.signal(sig, handler)
+        return self.summary(refused)
+
+    def summary(self, realtime_refused=(), **extra) -> dict:
+        return self.stats.summary(extra={"realtime_refused": list(realtime_refused), "key_bits": self.crypto.pk.bits,
+                                         "controller": self.design.kind, **extra})
 
 
-def _only_row(forced: dict, i: int) -> dict:
-    return {key: c for key, c in forced.items() if key[0] == i}
-
-
-class Phase:
-    """What one EVAL exchange brought back: per-row exact sums, ⊥s, timings."""
-
-    def __init__(self, cols):
-        self.cols = cols
-        self.k = None
-        self.fault = None
-        self.acc: dict = {}  # row -> exact sum, or None if any product failed
-        self.rows: dict = {}  # row -> [(ct or ⊥, ct or ⊥)] (kept for the unchecked experiment path)
-        self.plains: dict = {}  # (row, j, t) -> decrypted product
-        self.dec_bottoms: set = set()
-        self.eval_bottoms: set = set()
-        self.forced: dict = {}
-        self.enc_xi = None
-        self.xi_plain = None
-        self.consistency_failures: list = []
-        self.enc_ms = self.wait_ms = self.dec_ms = 0.0
-
-    def absorb(self, res: DecPlusResult) -> None:
-        self.acc.update(res.acc)
-        self.plains.update(res.plains)
-        self.dec_bottoms.update(b[:3] for b in res.bottoms if b[3] != "eval")
-
-    def bottoms(self) -> set:
-        """{(i, j, θ, where)}: Eval's reports for this request, and Dec's own findings."""
-        return {(*b, "eval") for b in self.eval_bottoms} | {(*b, "dec") for b in self.dec_bottoms - self.eval_bottoms}
+def _order(c: Component):
+    return (c.i, c.j, c.theta, c.where)

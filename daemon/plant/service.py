@@ -14,7 +14,10 @@ from khe_stage.daemon.control.reference import Reference
 log = logging.getLogger("khe_stage.daemon")
 
 
-def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, driver=None) -> tuple[PlantLoop, CycleLog | None]:
+def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, driver=None, link=None, clock=None,
+                    detection=None) -> tuple[PlantLoop, CycleLog | None]:
+    """The loop of a validated config; ``driver``, ``link``, ``clock`` and ``detection`` replace the
+    configured ones (tests, virtual time, the experiment-only 'detection ignored' policy)."""
     keys = cfg["keys"]
     if not keys.get("decryption"):
         raise UserError(f"{cfg.get('_source', 'config')}: keys.decryption: is required for the plant daemon")
@@ -36,8 +39,9 @@ def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, drive
     if driver is None:
         from khe_stage import drivers
 
-        driver = drivers.create(cfg["driver"])
+        driver = drivers.create(cfg["driver"], **({"clock": clock} if clock is not None and cfg["driver"]["name"] == "sim" else {}))
     cyclelog = CycleLog(log_path) if log_path else None
     loop = PlantLoop(cfg, driver, pk, skd, design, Reference.from_config(cfg["reference"]), bounds,
-                     cyclelog=cyclelog, metrics=metrics, notifier=notifier, consistency=consistency)
+                     cyclelog=cyclelog, metrics=metrics, notifier=notifier, consistency=consistency, link=link, clock=clock,
+                     detection=detection)
     return loop, cyclelog

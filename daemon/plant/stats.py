@@ -1,0 +1,132 @@
+"""The run's summary, accumulated cycle by cycle in bounded memory (no log file needed).
+
+Definitions (the summary's keys):
+
+    cycles                  cycles run (each has a record and a row in log.csv, if logged)
+    skipped_periods         periods skipped after overruns (no sample, no record)
+    deadline_misses         periods that missed a deadline: cycles with a timeout (u row, state
+                            rows or their pre-evaluation) or an overrun, plus skipped periods.
+                            Each period counts at most once, so
+    deadline_miss_fraction  = deadline_misses / (cycles + skipped_periods) ≤ 1
+    zeroed_cycles           cycles forced to 0 A; ``zeroed_by_reason`` by the kind of their
+                            first fault
+    fault_to_zero_ms        from the instant a cycle's first fault became known (for a missing
+                            reply, its deadline) to its 0 A write: p50, p99, max
+    detections              ⊥ and consistency episodes, one per component (record.py defines an
+                            episode); ``fault_episodes`` every episode of any kind
+    rho                     ρ(e) over cycles 200…999 (2 s to 10 s), when the run reached cycle 999
+
+Quantiles are over the latest `WINDOW` cycles (all of them in any run of under 27 minutes).
+"""
+from __future__ import annotations
+
+import math
+from array import array
+
+from khe_stage.daemon.plant.record import CycleRecord, EpisodeTracker, FaultKind
+
+WINDOW = 1 << 14  # 16384 cycles: 2.7 min at 100 Hz; 128 kB per quantity
+PHASES = ("enc_ms", "wait_u_ms", "dec_ms", "pre_ms", "pre_wait_ms", "pre_dec_ms", "start_jitter_ms")
+
+
+class Ring:
+    """The latest ``size`` floats, in a fixed array."""
+
+    def __init__(self, size: int = WINDOW):
+        self.buf = array("d", bytes(8 * size))
+        self.n = 0
+
+    def add(self, v) -> None:
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            return
+        self.buf[self.n % len(self.buf)] = v
+        self.n += 1
+
+    def values(self) -> list[float]:
+        return list(self.buf[: min(self.n, len(self.buf))])
+
+
+def quantiles(values: list[float]) -> dict:
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    v = sorted(values)
+    mid = len(v) // 2
+    p50 = v[mid] if len(v) % 2 else 0.5 * (v[mid - 1] + v[mid])
+    return {"p50": p50, "p99": v[min(len(v) - 1, math.ceil(0.99 * len(v)) - 1)], "max": v[-1]}
+
+
+class RunStats:
+    def __init__(self, period_s: float, on_episode_start=None, on_episode_end=None):
+        self.period_s = period_s
+        self.cycles = self.skipped_periods = self.missed_cycles = self.overruns = 0
+        self.zeroed = self.saturated = self.reinitialised = self.late_starts = 0
+        self.zeroed_by_reason: dict[str, int] = {}
+        self.rho_sum, self.rho_n, self.last_k = 0.0, 0, -1
+        self.rings = {name: Ring() for name in ("latency_ms", "cycle_ms", "fault_to_zero_ms", *PHASES)}
+        self.episodes = EpisodeTracker(on_episode_start, on_episode_end)
+
+    def add(self, rec: CycleRecord) -> None:
+        self.cycles += 1
+        self.last_k = rec.k
+        if rec.timed_out:
+            self.missed_cycles += 1
+        if any(f.kind is FaultKind.OVERRUN for f in rec.faults):
+            self.overruns += 1
+        if rec.faults:
+            self.zeroed += 1
+            reason = rec.fault.kind.value
+            self.zeroed_by_reason[reason] = self.zeroed_by_reason.get(reason, 0) + 1
+        self.saturated += rec.saturated
+        self.reinitialised += rec.reinitialised
+        # A cycle that began more than 1 ms after its deadline: the machine did not run the loop
+        # when it should have woken (on a VM, the host did not schedule it).
+        self.late_starts += (rec.start_jitter_ms or 0.0) > 1.0
+        if 200 <= rec.k < 1000 and not math.isnan(rec.y_m):
+            self.rho_sum += abs(rec.r_m - rec.y_m)
+            self.rho_n += 1
+        rings = self.rings
+        rings["latency_ms"].add(rec.latency_ms)
+        rings["cycle_ms"].add(rec.cycle_ms)
+        rings["fault_to_zero_ms"].add(rec.fault_to_zero_ms)
+        for name in PHASES:
+            rings[name].add(getattr(rec, name))
+        self.episodes.add(rec)
+
+    def skipped(self, n: int) -> None:
+        self.skipped_periods += n
+
+    def finish(self) -> None:
+        self.episodes.close_all()
+
+    @property
+    def deadline_misses(self) -> int:
+        return self.missed_cycles + self.skipped_periods
+
+    def summary(self, extra: dict | None = None) -> dict:
+        periods = self.cycles + self.skipped_periods
+        eps = self.episodes.episodes()
+        s = {
+            "cycles": self.cycles,
+            "period_s": self.period_s,
+            "deadline_misses": self.deadline_misses,
+            "deadline_miss_fraction": self.deadline_misses / periods if periods else 0.0,
+            "overruns": self.overruns,
+            "skipped_periods": self.skipped_periods,
+            "zeroed_cycles": self.zeroed,
+            "zeroed_by_reason": dict(sorted(self.zeroed_by_reason.items())),
+            "saturated_cycles": self.saturated,
+            "reinitialisations": self.reinitialised,
+            "fault_to_zero_ms": quantiles(self.rings["fault_to_zero_ms"].values()),
+            "rho": self.rho_sum / self.rho_n if self.last_k >= 999 and self.rho_n else None,
+            "rho_samples": self.rho_n,
+            "latency_ms": quantiles(self.rings["latency_ms"].values()),
+            "cycle_ms": quantiles(self.rings["cycle_ms"].values()),
+            "phase_ms": {name: quantiles(self.rings[name].values()) for name in PHASES},
+            "detections": [e.as_dict(self.period_s) for e in eps if e.kind in (FaultKind.BOTTOM, FaultKind.CONSISTENCY)],
+            "fault_episodes": [e.as_dict(self.period_s) for e in eps],
+            "fault_episodes_total": self.episodes.total,
+            "late_starts_over_1ms": self.late_starts,
+        }
+        if extra:
+            s.update(extra)
+        return s
