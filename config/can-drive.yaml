@@ -11,7 +11,7 @@ plant:
 crypto:
   gamma_phi: 1.0e15
   gamma_xi: 1.0e16
-  u_bound_amperes: 3.6
+  u_bound_amperes: 10.0
 keys:
   public: ../run/keys/pk.json
   decryption: ../run/keys/skd.json

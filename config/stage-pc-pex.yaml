@@ -13,7 +13,7 @@ plant:
 crypto:
   gamma_phi: 1.0e15
   gamma_xi: 1.0e16
-  u_bound_amperes: 3.6
+  u_bound_amperes: 10.0
 keys:
   public: /etc/khe-stage/keys/pk.json
   decryption: /etc/khe-stage/keys/skd.json      # daemon only: delete this line in the controller's copy

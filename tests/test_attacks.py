@@ -5,7 +5,7 @@ import pytest
 
 from helpers import rows_of, start_controller, write_config
 from khe_stage.daemon.ops import config
-from khe_stage.daemon.encrypted import matrix as ep
+from khe_stage.daemon.encrypted import engines, matrix as ep
 from khe_stage.daemon.control.design import PAPER_PHI
 from khe_stage.daemon.khe.keyfiles import load_public_key
 from khe_stage.daemon.plant.service import make_plant_loop
@@ -102,8 +102,8 @@ def test_case1_with_detection_ignored_degrades_but_stays_stable(tmp_path, keyset
 def test_every_component_and_several_lambdas_is_detected_and_named(keyset):
     pk, skd, skh = keyset
     enc_phi = ep.encrypt_matrix(pk, PAPER_PHI, 10**15)
-    plant = ep.PlantCrypto(pk, skd, 10**15, 10**16, 7)
-    engine = ep.ControllerEngine(pk, skh, ep.EncryptedMatrix([[list(p) for p in r] for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
+    plant = engines.PlantCrypto(pk, skd, 10**15, 10**16, 7)
+    engine = engines.ControllerEngine(pk, skh, ep.EncryptedMatrix([[list(p) for p in r] for r in enc_phi.cts], enc_phi.gamma, enc_phi.fingerprint))
     rng = random.Random(5)
     xi = [0.01, -0.002, 0.02, 0.001, 0.03, 0.02, 0.019]
     found = 0

@@ -113,7 +113,7 @@ def test_a_reply_that_misses_its_deadline_gives_zero_current(tmp_path, keyset):
     late = [r for r in rows if 1.0 <= float(r["t_s"]) < 1.1]
     assert late and all(float(r["u_a"]) == 0.0 and r["fault"].startswith("timeout") for r in late)
     after = [r for r in rows if float(r["t_s"]) >= 1.5]
-    assert sum(1 for r in after if not r["fault"]) >= 0.9 * len(after)
+    assert sum(1 for r in after if not r["fault"]) >= 0.9 * len(after), [(r["k"], r["fault"], r["fault_phase"], r["fault_detail"]) for r in after if r["fault"]]
     assert summary["deadline_misses"] >= len(late)
 
 
@@ -218,7 +218,8 @@ def test_driver_errors_give_zero_current_and_are_recorded(tmp_path, keyset):
         ctl.stop()
     rows = rows_of(tmp_path / "log.csv")
     bad = [r for r in rows if r["fault"].startswith("driver")]
-    assert any("encoder board" in r["fault"] for r in bad) and any("DA write failed" in r["fault"] for r in bad)
+    assert any("encoder board" in r["fault_detail"] and r["fault_phase"] == "sense" for r in bad)
+    assert any("DA write failed" in r["fault_detail"] and r["fault_phase"] == "u_row" for r in bad)
     assert all(float(r["u_a"]) == 0.0 for r in bad)
     assert loop.driver.last_current_a == 0.0  # the base class wrote 0 A after each failed write
     assert sum(1 for r in rows[-30:] if not r["fault"]) >= 15  # and the loop carried on
@@ -264,11 +265,11 @@ def test_an_overrun_writes_zero_at_once_and_counts_every_skipped_period(tmp_path
     class StallingMetrics:
         """Stalls 35 ms after cycle 40 is complete: only the overrun path can react to it."""
 
-        def cycle_done(self, row, misses):
-            if row["k"] == 40:
+        def cycle_done(self, rec):
+            if rec.k == 40:
                 time.sleep(0.035)
 
-        def overrun(self, skipped):
+        def overrun(self, skipped, newly_missed=True, zeroed_by_it=True):
             self.skipped = skipped
 
     cfg_path = write_config(tmp_path, keyset=keyset, reference={"profile": "steps", "steps": [[0.0, 0.02]]})
@@ -302,6 +303,6 @@ def test_both_processes_spinning_serve_a_clean_run(tmp_path, keyset):
         loop, summary, rows = run_loop(cfg_path, 2.0, tmp_path)
     finally:
         assert ctl.stop() == 0  # a spinning controller still stops cleanly on SIGTERM
-    assert loop.client.spin and loop.spin_s == 0.0005
+    assert loop.link.spin and loop.clock.spin_s == 0.0005
     assert len(rows) >= 180 and sum(1 for r in rows if not r["fault"]) >= 0.9 * len(rows)
     assert all(float(r["u_a"]) == float(r["u_check_a"]) for r in rows if not r["fault"])

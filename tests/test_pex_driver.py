@@ -8,7 +8,9 @@ from khe_stage.drivers import DriverError, create
 from khe_stage.drivers.pex import PexDriver
 
 def section(stub, **kw):
-    cfg = config.validate({"driver": {"name": "pex", "pex": {"da_library": stub.path, "counter_library": stub.path, **kw}}})
+    u_bound = 2 * kw.get("max_current_amperes", 3.6)  # the decoding bound must lie beyond the current limit
+    cfg = config.validate({"driver": {"name": "pex", "pex": {"da_library": stub.path, "counter_library": stub.path, **kw}},
+                           "crypto": {"u_bound_amperes": u_bound}})
     return cfg["driver"]
 
 

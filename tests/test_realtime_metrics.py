@@ -35,11 +35,19 @@ def test_accepted_affinity_takes_effect():
 
 def test_metric_names_units_and_buckets():
     m = DaemonMetrics(key_bits=120, controller="dob_pid")
-    row = {"cycle_ms": 5.0, "latency_ms": 0.8, "enc_ms": 0.1, "wait_u_ms": 0.5, "dec_ms": 0.5, "pre_ms": 4.0, "zeroed": True,
-           "fault": "bottom", "bottoms": "6.1.2@eval", "r_m": 0.05, "y_m": 0.04, "e_m": 0.01, "u_a": 0.0, "dhat_a": 0.02}
-    m.cycle_done(row, deadline_misses=2)
+    from khe_stage.daemon.plant.record import Component, CycleRecord, Fault, FaultKind, Phase
+
+    c = Component(6, 1, 2, "eval")
+    rec = CycleRecord(7, 100.0, 0.07, r_m=0.05, y_m=0.04, u_a=0.0, dhat_a=0.02, cycle_ms=5.0, enc_ms=0.1, wait_u_ms=0.5,
+                      dec_ms=0.5, pre_ms=4.0, start_jitter_ms=0.0, first_write_at=100.0008, zero_write_at=100.0008,
+                      faults=[Fault(FaultKind.TIMEOUT, Phase.U_ROW, known_at=100.0005), Fault(FaultKind.BOTTOM, Phase.PRE, (c,))],
+                      bottoms=(c,))
+    m.cycle_done(rec)
+    m.overrun(1)
     text = generate_latest(m.registry).decode()
-    for line in ("khe_stage_cycles_total 1.0", "khe_stage_deadline_misses_total 2.0", 'khe_stage_zeroed_cycles_total{reason="bottom"} 1.0',
+    for line in ("khe_stage_cycles_total 1.0", "khe_stage_deadline_misses_total 2.0", 'khe_stage_zeroed_cycles_total{reason="timeout"} 1.0',
+                 'khe_stage_zeroed_cycles_total{reason="bottom"} 0.0', "khe_stage_fault_to_zero_seconds_count 1.0",
+                 'khe_stage_fault_to_zero_seconds_bucket{le="0.0002"} 0.0', 'khe_stage_fault_to_zero_seconds_bucket{le="0.0005"} 1.0',
                  'khe_stage_detections_total{component="6.1.2",where="eval"} 1.0', "khe_stage_position_meters 0.04",
                  "khe_stage_current_amperes 0.0", "khe_stage_key_bits 120.0", 'khe_stage_cycle_seconds_bucket{le="5e-05"} 0.0',
                  'khe_stage_cycle_seconds_bucket{le="0.0075"} 1.0', 'khe_stage_phase_seconds_count{phase="round_trip"} 1.0'):

@@ -101,9 +101,13 @@ class DaemonMetrics:
             if v is not None and not math.isnan(v):
                 gauge.set(v)
 
-    def overrun(self, skipped: int) -> None:
+    def overrun(self, skipped: int, newly_missed: bool = True, zeroed_by_it: bool = True) -> None:
+        """An overrun of the cycle just reported (a miss, unless it had timed out already; its
+        zeroing, unless an earlier fault had zeroed it) and the ``skipped`` periods after it."""
         self.overruns.inc()
-        self.misses.inc(skipped)
+        self.misses.inc(skipped + (1 if newly_missed else 0))
+        if zeroed_by_it:
+            self.zeroed.labels(FaultKind.OVERRUN.value).inc()
 
 
 class ControllerMetrics:

@@ -449,14 +449,18 @@ class PlantLoop:
         log.info("fault episode ended: %s, %d cycles from t = %.2f s", what, ep.cycles, ep.t_s)
 
     # ---- the scheduler -----------------------------------------------------------------------
-    def _emit(self, rec: CycleRecord) -> None:
-        self.stats.add(rec)
-        if self.cyclelog is not None:
-            self.cyclelog.append(rec)
+    def _report(self, rec: CycleRecord) -> None:
+        """Metrics and the watchdog: part of the period's work (an overrun check follows)."""
         if self.metrics is not None:
             self.metrics.cycle_done(rec)
         if self.notifier is not None:
             self.notifier.cycle_done(rec.k)
+
+    def _record(self, rec: CycleRecord) -> None:
+        """The finished record, overrun included, to the summary and the log (a queue)."""
+        self.stats.add(rec)
+        if self.cyclelog is not None:
+            self.cyclelog.append(rec)
 
     def run(self, duration_s: float, connect_timeout_s: float = 10.0) -> dict:
         n_cycles = int(round(duration_s / self.Ts))
@@ -495,22 +499,24 @@ class PlantLoop:
                 t_sched = t_start + k * self.Ts
                 self.clock.sleep_until(t_sched)
                 rec = self.cycle(k, t_sched)
+                self._report(rec)
                 next_k = k + 1
                 next_deadline = t_start + next_k * self.Ts
                 if self.now() > next_deadline:
                     # Overrun: the current written this cycle has outlived its period, so 0 A
                     # now (never a stale command); count every period whose sample is skipped,
                     # and go on at the next deadline still in the future rather than bursting.
+                    first, missed = not rec.faults, rec.timed_out
                     _Output(self, rec).fail(Fault(FaultKind.OVERRUN, Phase.SCHEDULE, detail="the cycle ended after the next period began",
                                                   known_at=next_deadline))
                     next_k = int(math.floor((self.now() - t_start) / self.Ts)) + 1
                     self.stats.skipped(next_k - k - 1)
                     if self.metrics is not None:
-                        self.metrics.overrun(next_k - k - 1)
+                        self.metrics.overrun(next_k - k - 1, newly_missed=not missed, zeroed_by_it=first)
                     # The pre-evaluation was for a skipped cycle: redo it in the time left
                     # before the next deadline (if that is too short, the next cycle is zeroed).
                     self.pre = self._pre_phase(next_k, t_start + (next_k - 1) * self.Ts)
-                self._emit(rec)
+                self._record(rec)
                 k = next_k
         finally:
             try:

@@ -1,0 +1,72 @@
+"""The run summary's counts and quantiles, from known typed records (plant.stats)."""
+import pytest
+
+from khe_stage.daemon.plant.record import Component, CycleRecord, Fault, FaultKind, Phase
+from khe_stage.daemon.plant.stats import RunStats, quantiles
+
+
+def _rec(k, jitter=0.1, faults=(), bottoms=(), y=0.0):
+    r = CycleRecord(k, 0.01 * k, 0.01 * k, r_m=0.0, y_m=y, start_jitter_ms=jitter, cycle_ms=3.0)
+    r.first_write_at = r.t_sched + jitter / 1e3 + (0.5 + k) / 1e3  # latency 0.5 + k ms
+    r.faults, r.bottoms = list(faults), tuple(bottoms)
+    return r
+
+
+TIMEOUT_U = Fault(FaultKind.TIMEOUT, Phase.U_ROW)
+TIMEOUT_PRE = Fault(FaultKind.TIMEOUT, Phase.PRE)
+BOTTOM = Fault(FaultKind.BOTTOM, Phase.PRE, (Component(6, 1, 2, "eval"),))
+
+
+def test_summary_counts_zeroed_cycles_by_reason_late_starts_and_misses():
+    s = RunStats(0.01)
+    for rec in (_rec(0), _rec(1, jitter=1.5), _rec(2, jitter=30.0, faults=[TIMEOUT_U]), _rec(3, faults=[BOTTOM]),
+                _rec(4, faults=[TIMEOUT_PRE, TIMEOUT_U])):  # two timeouts in one period: one miss
+        s.add(rec)
+    s.skipped(1)
+    out = s.summary()
+    assert out["late_starts_over_1ms"] == 2
+    assert out["zeroed_cycles"] == 3 and out["zeroed_by_reason"] == {"bottom": 1, "timeout": 2}
+    # 5 cycles ran and 1 period was skipped: misses are periods (2 cycles + 1 skipped) of 6
+    assert out["deadline_misses"] == 3 and out["skipped_periods"] == 1 and abs(out["deadline_miss_fraction"] - 3 / 6) < 1e-12
+    assert out["latency_ms"] == pytest.approx({"p50": 2.5, "p99": 4.5, "max": 4.5})
+    assert out["rho"] is None  # fewer than 1000 cycles: no ρ window
+
+
+def test_the_miss_fraction_cannot_exceed_one():
+    s = RunStats(0.01)
+    for k in range(10):
+        s.add(_rec(k, faults=[TIMEOUT_PRE, TIMEOUT_U, Fault(FaultKind.OVERRUN, Phase.SCHEDULE)]))
+    s.skipped(5)
+    assert s.summary()["deadline_miss_fraction"] == 1.0
+
+
+def test_rho_over_cycles_200_to_999():
+    s = RunStats(0.01)
+    for k in range(1000):
+        s.add(_rec(k, y=0.001 if k >= 200 else 0.5))
+    out = s.summary()
+    assert out["rho_samples"] == 800 and abs(out["rho"] - 0.001) < 1e-15
+
+
+def test_one_detection_per_component_and_episode():
+    a, b = Component(6, 1, 2, "eval"), Component(5, 5, 2, "dec")
+    s = RunStats(0.01)
+    s.add(_rec(0))
+    s.add(_rec(1, faults=[BOTTOM], bottoms=[a]))
+    s.add(_rec(2, faults=[Fault(FaultKind.BOTTOM, Phase.PRE, (a, b))], bottoms=[a, b]))
+    s.add(_rec(3))  # a clean cycle ends both
+    s.add(_rec(4, faults=[BOTTOM], bottoms=[a]))
+    s.finish()
+    dets = s.summary()["detections"]
+    assert [(d["t"], d["component"], d["where"], d["cycles"]) for d in dets] == [
+        (0.01, [6, 1, 2], "eval", 2), (0.02, [5, 5, 2], "dec", 1), (0.04, [6, 1, 2], "eval", 1)]
+
+
+def test_quantiles_keep_a_bounded_window():
+    from khe_stage.daemon.plant.stats import WINDOW, Ring
+
+    r = Ring()
+    for v in range(WINDOW + 100):
+        r.add(float(v))
+    assert len(r.values()) == WINDOW and max(r.values()) == WINDOW + 99 and min(r.values()) == 100
+    assert quantiles([1.0, 2.0, 3.0, 4.0]) == {"p50": 2.5, "p99": 4.0, "max": 4.0}
