@@ -5,9 +5,6 @@ import logging
 
 from khe_stage.daemon.errors import UserError
 from khe_stage.daemon.ops import config
-from khe_stage.daemon.ops.cyclelog import write_summary
-from khe_stage.daemon.plant.service import make_plant_loop
-from khe_stage.daemon.ops.notify import Notifier
 
 log = logging.getLogger("khe_stage.daemon")
 
@@ -40,6 +37,10 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
+    from khe_stage.daemon.ops.cyclelog import write_summary
+    from khe_stage.daemon.ops.notify import Notifier
+    from khe_stage.daemon.plant.service import make_plant_loop
+
     cfg = config.load(args.config)
     if (cfg.get("experiment") or {}).get("ignore_detection"):
         raise UserError(f"{args.config}: experiment.ignore_detection is for `khe-stage run` and `experiment` only; "

@@ -1,0 +1,61 @@
+"""The `khe-stage` command: one module per subcommand, only the chosen one imported; `run --mitm`."""
+import json
+import subprocess
+import sys
+
+from helpers import rows_of, write_config
+
+
+def _modules_after(args: list[str]) -> set[str]:
+    code = ("import sys, contextlib, io\nfrom khe_stage.tools import cli\n"
+            f"with contextlib.redirect_stdout(io.StringIO()): rc = cli.main({args!r})\n"
+            "print(rc, ' '.join(sorted(m for m in sys.modules if m.startswith(('khe_stage', 'matplotlib', 'gmpy2', 'can')))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True).stdout.split()
+    assert out[0] == "0"
+    return set(out[1:])
+
+
+def test_only_the_chosen_subcommand_is_imported(tmp_path):
+    mods = _modules_after(["config-reference"])
+    assert "khe_stage.tools.keys_cmd" in mods
+    for heavy in ("khe_stage.tools.experiment", "khe_stage.tools.bench", "khe_stage.tools.run_cmd", "khe_stage.daemon.khe.fast",
+                  "khe_stage.daemon.plant.loop", "matplotlib", "gmpy2", "can"):
+        assert heavy not in mods, heavy
+    mods = _modules_after(["zero-output", "--config", str(write_config(tmp_path))])  # systemd's ExecStopPost
+    assert "khe_stage.tools.daemon_cmd" in mods and "khe_stage.daemon.khe.fast" not in mods and "matplotlib" not in mods
+
+
+def test_unknown_command_and_help():
+    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "nonsense"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "invalid choice" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "--help"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "experiment" in r.stdout and "zero-output" in r.stdout
+
+
+def test_run_with_a_mitm_that_withholds_the_state_rows(tmp_path):
+    cfg = write_config(tmp_path)
+    rules = tmp_path / "rules.json"
+    rules.write_text(json.dumps([{"kind": "psi_withhold_state", "t0_s": 1.0, "t1_s": 1.3}]))
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "run", "--config", str(cfg), "--out", str(out),
+                        "--duration", "2", "--mitm", str(rules)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rows = rows_of(out / "log.csv")
+    window = [row for row in rows if 1.0 <= float(row["t_s"]) < 1.3]
+    assert window and all(float(row["u_a"]) == 0.0 and row["fault"] for row in window)
+    # where the u row came (most cycles), its current went out, then 0 A at the state deadline
+    actuated = [row for row in window if row["fault_phase"] == "state_rows"]
+    assert len(actuated) >= len(window) // 2
+    assert all(row["fault"] == "timeout" and float(row["first_write_a"]) != 0.0 for row in actuated)
+    assert "psi_withhold_state" in (out / "mitm.log").read_text()
+    after = [row for row in rows if float(row["t_s"]) >= 1.5]
+    assert sum(1 for row in after if not row["fault"]) >= 0.8 * len(after)
+
+
+def test_a_bad_rules_file_is_refused_before_anything_starts(tmp_path):
+    cfg = write_config(tmp_path)
+    rules = tmp_path / "rules.json"
+    rules.write_text(json.dumps([{"kind": "psi_eps", "component": [6, 7, 2]}]))
+    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "run", "--config", str(cfg), "--out", str(tmp_path / "o"),
+                        "--mitm", str(rules)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "rule 0 (psi_eps): missing lam" in r.stderr

@@ -1,0 +1,92 @@
+"""Position is not bound by KHE; the plant-side consistency check binds it, over every row.
+
+A reply part relabelled as another row, a request whose column list is rewritten, or two ξ
+columns swapped pass every KHE check (no key is needed for any of it).  These tests apply the
+`khe-stage mitm` rules themselves (tools/mitm.py) to the frames of a virtual-time loop.
+"""
+import pytest
+
+from helpers import run_virtual, virtual_loop
+from khe_stage.daemon.net import protocol
+from khe_stage.daemon.plant.record import FaultKind, Phase
+from khe_stage.tools.mitm import Mitm
+
+K = 40
+WINDOW = {"t0_s": K * 0.01, "t1_s": (K + 1) * 0.01}  # the exchanges of cycle K (its pre-evaluation, its y column)
+HOLD = {"profile": "steps", "steps": [[0.0, 0.0], [0.1, 0.02]]}
+
+
+def through(mitm: Mitm, only_y: bool = False):
+    """(reply script, request script) for LocalLink that pass each frame through the MITM rules."""
+    cols_of = {}
+
+    def request_script(seq, payload):
+        k = payload[0]
+        cols_of[seq] = list(payload[2 + k : 2 + k + payload[1 + k]])  # the plant's own column list
+        if only_y and seq % 2 == 0:
+            return payload
+        return mitm._request(protocol.frame(protocol.EVAL, seq, payload)[:12], payload)[12:]
+
+    def script(seq, part, payload):
+        if only_y and seq % 2 == 0:
+            return payload
+        _, frames = mitm._reply(protocol.frame(protocol.EVAL_PART, seq, payload)[:12], payload, cols_of, 0.0)
+        return frames[0][12:] if frames else None
+
+    return script, request_script
+
+
+def run(tmp_path, keyset, rule, check: bool, only_y=False):
+    probe, _, _, _ = virtual_loop(tmp_path / "probe", keyset, log=False)
+    mitm = Mitm("unix:/nonexistent", "unix:/nonexistent", [rule | WINDOW], pk=probe.crypto.pk)
+    script, request_script = through(mitm, only_y)
+    loop, _, _, _ = virtual_loop(tmp_path / "run", keyset, script, request_script, log=False, reference=HOLD,
+                                 daemon={"consistency_check": check})
+    recs = []
+    loop.cyclelog = type("Sink", (), {"append": lambda self, r: recs.append(r), "close": lambda self: None})()
+    summary = run_virtual(loop, None, 0.6)
+    assert any(k == K for k, _ in mitm.applied)  # the rule did act on cycle K
+    return {r.k: r for r in recs}, summary
+
+
+# Cycle K's pre-evaluation (its known columns 1…6) is the first exchange the rule hits, so the
+# cycle is zeroed from its sample on and its y column is never sent: what is named is there.
+CASES = [
+    # the u row and e(t)'s row swap labels: both rows named, nothing else
+    ({"kind": "psi_relabel_rows", "rows": [6, 1]}, lambda named: {i for i, j, t in named} == {1, 6}),
+    # r's column relabelled as y's: the controller multiplies r̄ by Φ's column 7; column 6 is named
+    ({"kind": "xi_relabel_cols", "columns": [7, 6]}, lambda named: {j for i, j, t in named} == {6}),
+    # d̂ and r swap places in the request: columns 5 and 6 are named
+    ({"kind": "xi_swap", "columns": [5, 6]}, lambda named: {j for i, j, t in named} == {5, 6}),
+]
+
+
+@pytest.mark.parametrize("rule, some_named", CASES, ids=[c[0]["kind"] for c in CASES])
+def test_khe_alone_actuates_the_falsified_current(tmp_path, keyset, rule, some_named):
+    recs, _ = run(tmp_path, keyset, rule, check=False)
+    rec = recs[K]
+    assert not rec.faults and not rec.bottoms  # every tag verified ...
+    assert abs(rec.u_check_a - rec.u_plain_a) > 1e-6 and rec.u_a == rec.first_write_a != 0.0  # ... and a wrong current went out
+
+
+@pytest.mark.parametrize("rule, some_named", CASES, ids=[c[0]["kind"] for c in CASES])
+def test_the_consistency_check_catches_it_names_the_components_and_zeroes(tmp_path, keyset, rule, some_named):
+    recs, summary = run(tmp_path, keyset, rule, check=True)
+    rec = recs[K]
+    assert rec.fault.kind is FaultKind.CONSISTENCY and rec.first_write_a == 0.0 and rec.u_a == 0.0  # 0 A from the start
+    named = {(c.i, c.j, c.theta) for c in rec.bottoms}
+    assert some_named(named) and all(c.where == "consistency" for c in rec.bottoms)
+    assert (rec.fault.phase, rec.fault.components) == (Phase.PRE, tuple(sorted(rec.bottoms, key=lambda c: (c.i, c.j, c.theta))))
+    assert not any(r.faults for k, r in recs.items() if k > K + 1)  # and the loop goes on
+    assert all(d["kind"] == "consistency" for d in summary["detections"])
+
+
+def test_state_rows_are_checked_too_after_actuation(tmp_path, keyset):
+    # two state rows relabelled in the y column only: the u row is genuine and actuates, the
+    # relabelled rows are caught as they arrive and the current is taken off at once
+    recs, _ = run(tmp_path, keyset, {"kind": "psi_relabel_rows", "rows": [2, 3]}, check=True, only_y=True)
+    rec = recs[K]
+    assert rec.first_write_a != 0.0 and rec.u_a == 0.0
+    assert (rec.fault.kind, rec.fault.phase) == (FaultKind.CONSISTENCY, Phase.STATE_ROWS)
+    assert {(2, 7, 2), (3, 7, 2)} <= {(c.i, c.j, c.theta) for c in rec.bottoms}
+    assert rec.zero_write_at == rec.fault.known_at  # virtual time: 0 A the instant it was known
