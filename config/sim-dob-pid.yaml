@@ -24,9 +24,15 @@ transport:
 daemon:
   reply_deadline_s: 0.006
   on_fault: resume
-  realtime: {cpus: [0]}            # a 2-core laptop or CI machine: the loop on CPU 0 ...
+  state_deadline_s: 0.008
+  # A 2-core laptop or CI machine: the loop on CPU 0 under SCHED_FIFO, sleeping in the kernel.
+  # Where FIFO is not allowed (not root, no RLIMIT_RTPRIO) it says so at start-up and runs
+  # SCHED_OTHER, spinning on its CPU instead (wait: auto).  A refused setting only warns.
+  # keep_awake: an idle-priority busy process on the CPU, so that a VM's vCPU never halts
+  # between periods (a halted vCPU wakes 0.1-1 ms late); drop it on bare metal.
+  realtime: {priority: 80, cpus: [0], keep_awake: true}
 controller_process:
-  realtime: {cpus: [1]}            # ... and the controller on CPU 1 (a refused setting only warns)
+  realtime: {priority: 70, cpus: [1], keep_awake: true}   # ... and the controller on CPU 1, the same way
 reference:
   profile: paper
   duration_s: 10.0

@@ -208,7 +208,8 @@ def test_a_held_state_that_keeps_failing_its_bounds_is_reinitialised(tmp_path, k
     assert not any(r.faults for r in sink.recs if r.k > re[0].k) and abs(sink.recs[-1].e_m) < 1e-3  # tracking again
 
 
-def test_a_persistent_bottom_is_never_answered_by_reinitialisation(tmp_path, keyset):
+def test_a_persistent_bottom_is_never_answered_by_reinitialisation(tmp_path, keyset, caplog):
+    caplog.set_level("INFO", logger="khe_stage.daemon")
     window = range(30, 90)
     state = {}
 
@@ -233,6 +234,8 @@ def test_a_persistent_bottom_is_never_answered_by_reinitialisation(tmp_path, key
     assert not any(r.reinitialised for r in sink.recs)
     assert len(summary["detections"]) == 1 and summary["detections"][0]["component"] == [5, 5, 2]
     assert not any(r.faults for r in sink.recs if r.k > window[-1] + 3)  # resumes when the attack ends
+    # the journal: one line as the episode starts, one as it ends, the same definition as the summary
+    assert caplog.text.count("fault episode: bottom 5.5.2@eval") == 1 and caplog.text.count("fault episode ended: bottom 5.5.2@eval") == 1
 
 
 def test_rearm_clears_the_latch_and_restarts_from_the_measurement(tmp_path, keyset):

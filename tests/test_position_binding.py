@@ -90,3 +90,24 @@ def test_state_rows_are_checked_too_after_actuation(tmp_path, keyset):
     assert (rec.fault.kind, rec.fault.phase) == (FaultKind.CONSISTENCY, Phase.STATE_ROWS)
     assert {(2, 7, 2), (3, 7, 2)} <= {(c.i, c.j, c.theta) for c in rec.bottoms}
     assert rec.zero_write_at == rec.fault.known_at  # virtual time: 0 A the instant it was known
+
+
+def test_every_matching_mitm_rule_applies_in_file_order(keyset):
+    from khe_stage.daemon.encrypted.engines import ControllerEngine, PlantCrypto
+    from khe_stage.daemon.encrypted.matrix import encrypt_matrix
+    from khe_stage.daemon.control.design import PAPER_PHI
+
+    pk, skd, skh = keyset
+    engine = ControllerEngine(pk, skh, encrypt_matrix(pk, PAPER_PHI, 1e15))
+    plant = PlantCrypto(pk, skd, 1e15, 1e16, 7)
+    seq = 8 + 2 * K + 1
+    rules = [{"kind": "psi_eps", "component": [6, 7, 2], "lam": 3}, {"kind": "psi_eps", "component": [6, 7, 2], "lam": 5},
+             {"kind": "psi_eps", "component": [1, 7, 2], "lam": 7}]  # the last does not hit the u-row part
+    mitm = Mitm("unix:/x", "unix:/x", [r | WINDOW for r in rules], pk=pk)
+    enc_xi = plant.encrypt_xi([0.01])
+    part, last, bottoms, out, forced = next(engine.answer([5], [6], enc_xi))
+    payload = protocol.pack_part(part, last, bottoms, out, pk.width, forced)
+    _, frames = mitm._reply(protocol.frame(protocol.EVAL_PART, seq, payload)[:12], payload, {seq: [6]}, 0.0)
+    got = protocol.unpack_part(frames[0][12:], 1, pk.width).rows[5][0][1]
+    assert got.eps == out[5][0][1].eps * 15 % pk.p  # both rules, λ = 3 · 5
+    assert mitm.applied == [(K, "psi_eps"), (K, "psi_eps")]  # and only what acted is recorded

@@ -8,7 +8,7 @@ from prometheus_client import generate_latest
 from khe_stage.daemon.ops import realtime
 from khe_stage.daemon.ops.metrics import ControllerMetrics, DaemonMetrics
 
-BASE = {"required": False, "priority": 0, "cpus": [], "mlockall": False, "gc_freeze": True}
+BASE = {"wait": "auto", "required": False, "priority": 0, "cpus": [], "mlockall": False, "gc_freeze": True}
 
 
 def test_a_refused_setting_warns_or_stops(caplog):
@@ -16,7 +16,7 @@ def test_a_refused_setting_warns_or_stops(caplog):
     try:
         with caplog.at_level(logging.WARNING):
             refused = realtime.apply({**BASE, "cpus": [4095]})  # no such CPU
-        assert refused == ["CPU affinity [4095]"] and "refused" in caplog.text
+        assert refused.refused == ("CPU affinity [4095]",) and "refused" in caplog.text
         with pytest.raises(realtime.RealtimeRefused, match="required is true"):
             realtime.apply({**BASE, "cpus": [4095], "required": True})
     finally:
@@ -27,7 +27,8 @@ def test_accepted_affinity_takes_effect():
     before = os.sched_getaffinity(0)
     try:
         cpu = min(before)
-        assert realtime.apply({**BASE, "cpus": [cpu]}) == []
+        state = realtime.apply({**BASE, "cpus": [cpu]})
+        assert state.refused == () and not state.fifo and state.spin  # pinned, SCHED_OTHER, wait auto: spins
         assert os.sched_getaffinity(0) == {cpu}
     finally:
         os.sched_setaffinity(0, before)
@@ -43,7 +44,7 @@ def test_metric_names_units_and_buckets():
                       faults=[Fault(FaultKind.TIMEOUT, Phase.U_ROW, known_at=100.0005), Fault(FaultKind.BOTTOM, Phase.PRE, (c,))],
                       bottoms=(c,))
     m.cycle_done(rec)
-    m.overrun(1)
+    m.overrun(1, newly_missed=False, zeroed_by_it=False)  # it had timed out and been zeroed already
     text = generate_latest(m.registry).decode()
     for line in ("khe_stage_cycles_total 1.0", "khe_stage_deadline_misses_total 2.0", 'khe_stage_zeroed_cycles_total{reason="timeout"} 1.0',
                  'khe_stage_zeroed_cycles_total{reason="bottom"} 0.0', "khe_stage_fault_to_zero_seconds_count 1.0",
@@ -83,9 +84,34 @@ def test_sleep_until_sleeps_to_the_spin_margin_then_spins_to_the_deadline(monkey
     assert t[0] >= 0.010 and abs(sum(slept) - 0.010) < 1e-4
 
 
-def test_spins_only_when_asked_or_pinned():
+def test_spins_only_when_asked_or_pinned_and_never_by_default_under_fifo():
     base = {"wait": "auto", "cpus": []}
     assert not realtime.spins(base)
     assert realtime.spins({**base, "cpus": [0]})
+    assert not realtime.spins({**base, "cpus": [0]}, fifo=True)  # a SCHED_FIFO task blocks
     assert realtime.spins({**base, "wait": "spin"})
+
+
+def test_fifo_where_allowed_else_a_clear_fall_back(caplog):
+    import subprocess
+    import sys
+
+    # in a child, so this test process keeps its scheduler; as root FIFO takes, else it falls back
+    code = ("import logging, os; logging.basicConfig(level=logging.INFO)\n"
+            "from khe_stage.daemon.ops import realtime\n"
+            "rt = dict(required=False, priority=10, cpus=[min(os.sched_getaffinity(0))], mlockall=False, gc_freeze=False, wait='auto',"
+            " spin_before_deadline_s=0.0005)\n"
+            "s = realtime.apply(rt); print(s.fifo, s.spin)")
+    for drop_privilege in (False, True):
+        pre = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--"] if drop_privilege else []
+        if drop_privilege and (os.geteuid() != 0 or not __import__("shutil").which("setpriv")):
+            continue
+        r = subprocess.run(pre + [sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        fifo, spin = r.stdout.split()
+        may = os.geteuid() == 0 and not drop_privilege
+        if may:
+            assert (fifo, spin) == ("True", "False") and "SCHED_FIFO 10 on CPU" in r.stderr and "blocking waits" in r.stderr
+        elif fifo == "False":  # refused: a warning saying so, and the wait mode it falls back to
+            assert spin == "True" and "fell back" in r.stderr and "spinning waits" in r.stderr
     assert not realtime.spins({"wait": "block", "cpus": [0]})

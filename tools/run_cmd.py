@@ -211,7 +211,8 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
 def main(args) -> int:
     cfg = config.load(args.config)
     summary = run(cfg, Path(args.out), args.duration, args.attack, args.mitm)
-    keep = ("rho", "cycles", "deadline_misses", "zeroed_cycles", "latency_ms", "cycle_ms")
+    keep = ("rho", "cycles", "deadline_misses", "deadline_miss_fraction", "zeroed_cycles", "zeroed_by_reason", "saturated_cycles",
+            "fault_to_zero_ms", "latency_ms", "cycle_ms", "realtime")
     print(json.dumps({k: summary.get(k) for k in keep} | {"detections": len(summary["detections"])}, indent=1))
     print(f"log: {Path(args.out) / 'log.csv'}  summary: {Path(args.out) / 'summary.json'}")
     return 0

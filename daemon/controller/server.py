@@ -63,6 +63,7 @@ class ControllerServer:
         self.attack = None
         self.compute_anyway = None
         self._stop = False
+        self.spin = False  # decided when serving starts (`realtime.apply`)
         self.requests = 0
         self.errors = 0
 
@@ -76,7 +77,8 @@ class ControllerServer:
         from khe_stage.daemon.ops import realtime
 
         rt = self.cfg["controller_process"]["realtime"]
-        realtime.apply(rt)
+        rt_state = realtime.apply(rt, "controller")
+        self.spin = rt_state.spin
         realtime.bound_gil_handover()
         self.engine.refill()
         realtime.freeze_gc(rt["gc_freeze"])
@@ -102,6 +104,7 @@ class ControllerServer:
                     conn.close()
                     log.info("plant disconnected")
         finally:
+            rt_state.release()
             srv.close()
             address.unlink(self.address)
             log.info("controller stopped after %d requests (%d errors)", self.requests, self.errors)
@@ -119,7 +122,7 @@ class ControllerServer:
     def _serve(self, conn: socket.socket) -> None:
         from khe_stage.daemon.ops import realtime
 
-        spin = realtime.spins(self.cfg["controller_process"]["realtime"])
+        spin = self.spin
         last_seq = -1
         hello = None
         while not self._stop:

@@ -11,6 +11,7 @@ import gc
 import logging
 import os
 import time
+from dataclasses import dataclass
 
 from khe_stage.daemon.errors import UserError
 
@@ -22,8 +23,30 @@ class RealtimeRefused(UserError):
     pass
 
 
-def apply(rt: dict) -> list[str]:
-    """Apply the ``daemon.realtime`` section; return what was refused (empty if all took)."""
+@dataclass(frozen=True)
+class RealtimeState:
+    """What `apply` achieved: the settings refused, whether SCHED_FIFO took, how to wait."""
+
+    refused: tuple
+    fifo: bool
+    spin: bool
+    keep_awake: tuple = ()  # the idle-priority busy processes of `keep_awake`, if any
+
+    def release(self) -> None:
+        for proc in self.keep_awake:
+            proc.kill()
+            proc.wait()
+
+    @property
+    def wait(self) -> str:
+        return "spin" if self.spin else "block"
+
+
+def apply(rt: dict, who: str = "daemon") -> RealtimeState:
+    """Apply a ``realtime`` section and decide the wait mode; say in one line what took.
+
+    Where SCHED_FIFO is refused (not root, no RLIMIT_RTPRIO) and not required, the process goes on
+    under SCHED_OTHER, and ``wait: auto`` then spins on a pinned CPU instead of blocking."""
     refused = []
 
     def refuse(what: str, why: str):
@@ -47,7 +70,17 @@ def apply(rt: dict) -> list[str]:
         libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
         if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
             refuse("mlockall", os.strerror(ctypes.get_errno()))
-    return refused
+    fifo = bool(rt["priority"]) and os.sched_getscheduler(0) == os.SCHED_FIFO
+    awake = tuple(keep_awake(rt["cpus"])) if rt.get("keep_awake") and rt["cpus"] else ()
+    state = RealtimeState(tuple(refused), fifo, spins(rt, fifo), awake)
+    where = f"CPU {','.join(str(int(c)) for c in rt['cpus'])}" if rt["cpus"] else "any CPU"
+    sched = f"SCHED_FIFO {rt['priority']}" if fifo else "SCHED_OTHER"
+    fallback = " (SCHED_FIFO refused: fell back)" if rt["priority"] and not fifo else ""
+    (log.warning if fallback or (fifo and state.spin) else log.info)(
+        "%s: %s on %s, %s waits%s%s%s", who, sched, where, "spinning" if state.spin else "blocking",
+        ", CPU kept awake at idle priority" if awake else "", fallback,
+        " — a spinning SCHED_FIFO task starves its CPU" if fifo and state.spin else "")
+    return state
 
 
 # Python hands the GIL between threads only every "switch interval" (5 ms by default): a log or
@@ -62,8 +95,10 @@ def bound_gil_handover() -> None:
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
-def spins(rt: dict) -> bool:
-    """Whether a process waits by spinning (`wait`: spin, or auto with a CPU of its own).
+def spins(rt: dict, fifo: bool = False) -> bool:
+    """Whether a process waits by spinning: ``wait: spin``; or ``auto`` on a CPU of its own and
+    *not* under SCHED_FIFO (a real-time task that sleeps in the kernel is woken promptly, and
+    one that spins starves its CPU).
 
     Why: a sleeping CPU takes time to wake.  On this project's 2-core VM (`khe-stage bench-wakeup
     --samples 3000`) a blocked process answered a socket in 179 µs median (p99.9 2.4 ms) against
@@ -72,7 +107,7 @@ def spins(rt: dict) -> bool:
     process pinned to CPUs of its own.  A SCHED_FIFO process that spins starves everything else on
     its CPU: give it ``wait: block`` unless the CPU is isolated for it.
     """
-    return rt["wait"] == "spin" or (rt["wait"] == "auto" and bool(rt["cpus"]))
+    return rt["wait"] == "spin" or (rt["wait"] == "auto" and bool(rt["cpus"]) and not fifo)
 
 
 def sleep_until(deadline: float, spin_s: float = 0.0, clock=time.monotonic) -> None:
@@ -111,3 +146,34 @@ class MonotonicClock:
 
     def sleep_until(self, deadline: float) -> None:
         sleep_until(deadline, self.spin_s, self.now)
+
+
+_KEEP_AWAKE = "while True: pass"
+PR_SET_PDEATHSIG = 1
+
+
+def keep_awake(cpus) -> list:
+    """One SCHED_IDLE busy process per CPU, so that the CPU never halts while the loop sleeps.
+
+    Why: on a VM a halted vCPU is descheduled by the host and takes 0.1–1 ms or more to run again
+    when the loop's timer or socket wakes it (`khe-stage bench-wakeup`).  A busy task at idle
+    priority keeps the vCPU running; any SCHED_FIFO or SCHED_OTHER task preempts it at once (it
+    gets about 1.5 % of a CPU beside a SCHED_OTHER one).  Measured here (`khe-stage run` of
+    config/sim-dob-pid.yaml, 20 s, SCHED_FIFO with blocking waits): 51 missed periods without it,
+    0 and 8 with it.  On the stage PC use the kernel's ``idle=poll`` or isolated CPUs instead.
+    The processes die with this one (PR_SET_PDEATHSIG), and `RealtimeState.release` stops them."""
+    import signal
+    import subprocess
+    import sys
+
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    procs = []
+    for cpu in cpus:
+        def setup(cpu=int(cpu)):
+            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+            os.sched_setaffinity(0, {cpu})
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+
+        procs.append(subprocess.Popen([sys.executable, "-c", _KEEP_AWAKE], preexec_fn=setup, stdin=subprocess.DEVNULL,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    return procs

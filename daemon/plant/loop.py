@@ -166,12 +166,10 @@ class PlantLoop:
         self.crypto = PlantCrypto(pk, skd, cfg["crypto"]["gamma_phi"], cfg["crypto"]["gamma_xi"], self.n)
         self.width = pk.width
         rt = d["realtime"]
-        self.clock = clock or realtime.MonotonicClock(rt["spin_before_deadline_s"] if realtime.spins(rt) else 0.0)
+        self.clock = clock or realtime.MonotonicClock()  # how it waits is decided in run()
         self.now = self.clock.now
         self.link = link or ControllerClient(
-            cfg["transport"]["address"], protocol.Hello(pk.width, self.m, self.n, pk.fingerprint()),
-            cfg["transport"]["max_frame_bytes"], spin=realtime.spins(rt),
-        )
+            cfg["transport"]["address"], protocol.Hello(pk.width, self.m, self.n, pk.fingerprint()), cfg["transport"]["max_frame_bytes"])
         self.reply_deadline = d["reply_deadline_s"]
         self.state_deadline = d["state_deadline_s"]
         self.latch_policy = d["on_fault"] == "latch"
@@ -463,16 +461,39 @@ class PlantLoop:
             self.cyclelog.append(rec)
 
     def run(self, duration_s: float, connect_timeout_s: float = 10.0) -> dict:
-        n_cycles = int(round(duration_s / self.Ts))
+        """Configure (realtime, signals), activate (connect, enable the driver, warm up), run the
+        schedule for ``duration_s``, then deactivate: 0 A, driver disabled — whatever happened."""
         rt = self.cfg["daemon"]["realtime"]
-        refused = realtime.apply(rt)
-        realtime.bound_gil_handover()
+        rt_state = realtime.apply(rt, "daemon")
         handlers = {}
         try:
-            for sig, handler in ((signal.SIGTERM, self.stop), (signal.SIGINT, self.stop), (signal.SIGUSR1, self.rearm)):
-                handlers[sig] = signal.signal(sig, handler)
-        except ValueError:
-            pass  # not the main thread (a test driving the loop from a worker): no signals
+            if isinstance(self.clock, realtime.MonotonicClock):
+                self.clock.spin_s = rt["spin_before_deadline_s"] if rt_state.spin else 0.0
+            if hasattr(self.link, "spin"):
+                self.link.spin = rt_state.spin
+            realtime.bound_gil_handover()
+            try:
+                for sig, handler in ((signal.SIGTERM, self.stop), (signal.SIGINT, self.stop), (signal.SIGUSR1, self.rearm)):
+                    handlers[sig] = signal.signal(sig, handler)
+            except ValueError:
+                pass  # not the main thread (a test driving the loop from a worker): no signals
+            self._activate(connect_timeout_s)
+            realtime.freeze_gc(rt["gc_freeze"])  # its full collection must not eat into cycle 0
+            self._schedule(int(round(duration_s / self.Ts)))
+        finally:
+            try:
+                self.driver.write_current_a(0.0)
+            finally:
+                self.driver.disable()
+                realtime.unfreeze_gc(rt["gc_freeze"])
+                self.link.close()
+                self.stats.finish()
+                rt_state.release()
+                for sig, handler in handlers.items():
+                    signal.signal(sig, handler)
+        return self.summary(rt_state)
+
+    def _activate(self, connect_timeout_s: float) -> None:
         give_up = self.now() + connect_timeout_s
         while not self.link.connected and self.now() < give_up and not self._stop:
             self._next_connect = 0.0
@@ -487,52 +508,42 @@ class PlantLoop:
             if self.link.connected:
                 self._pre_phase(0, self.now(), seq=seq)
                 self.crypto.refill()
-        realtime.freeze_gc(rt["gc_freeze"])  # its full collection must not eat into cycle 0
+
+    def _schedule(self, n_cycles: int) -> None:
+        """Cycles at t_0 + k T_s (absolute deadlines); an overrun zeroes and skips ahead."""
         t_start = self.t_start = self.now() + self.Ts
         self.pre = self._pre_phase(0, t_start - self.Ts)
         self.crypto.refill()
         if self.notifier:
             self.notifier.ready(f"running {n_cycles} cycles")
         k = 0
-        try:
-            while k < n_cycles and not self._stop:
-                t_sched = t_start + k * self.Ts
-                self.clock.sleep_until(t_sched)
-                rec = self.cycle(k, t_sched)
-                self._report(rec)
-                next_k = k + 1
-                next_deadline = t_start + next_k * self.Ts
-                if self.now() > next_deadline:
-                    # Overrun: the current written this cycle has outlived its period, so 0 A
-                    # now (never a stale command); count every period whose sample is skipped,
-                    # and go on at the next deadline still in the future rather than bursting.
-                    first, missed = not rec.faults, rec.timed_out
-                    _Output(self, rec).fail(Fault(FaultKind.OVERRUN, Phase.SCHEDULE, detail="the cycle ended after the next period began",
-                                                  known_at=next_deadline))
-                    next_k = int(math.floor((self.now() - t_start) / self.Ts)) + 1
-                    self.stats.skipped(next_k - k - 1)
-                    if self.metrics is not None:
-                        self.metrics.overrun(next_k - k - 1, newly_missed=not missed, zeroed_by_it=first)
-                    # The pre-evaluation was for a skipped cycle: redo it in the time left
-                    # before the next deadline (if that is too short, the next cycle is zeroed).
-                    self.pre = self._pre_phase(next_k, t_start + (next_k - 1) * self.Ts)
-                self._record(rec)
-                k = next_k
-        finally:
-            try:
-                self.driver.write_current_a(0.0)
-            finally:
-                self.driver.disable()
-                realtime.unfreeze_gc(rt["gc_freeze"])
-                self.link.close()
-                self.stats.finish()
-                for sig, handler in handlers.items():
-                    signal.signal(sig, handler)
-        return self.summary(refused)
+        while k < n_cycles and not self._stop:
+            t_sched = t_start + k * self.Ts
+            self.clock.sleep_until(t_sched)
+            rec = self.cycle(k, t_sched)
+            self._report(rec)
+            next_k = k + 1
+            next_deadline = t_start + next_k * self.Ts
+            if self.now() > next_deadline:
+                # Overrun: the current written this cycle has outlived its period, so 0 A now
+                # (never a stale command); count every period whose sample is skipped, and go on
+                # at the next deadline still in the future rather than bursting.
+                first, missed = not rec.faults, rec.timed_out
+                _Output(self, rec).fail(Fault(FaultKind.OVERRUN, Phase.SCHEDULE, detail="the cycle ended after the next period began",
+                                              known_at=next_deadline))
+                next_k = int(math.floor((self.now() - t_start) / self.Ts)) + 1
+                self.stats.skipped(next_k - k - 1)
+                if self.metrics is not None:
+                    self.metrics.overrun(next_k - k - 1, newly_missed=not missed, zeroed_by_it=first)
+                # The pre-evaluation was for a skipped cycle: redo it in the time left before the
+                # next deadline (if that is too short, the next cycle is zeroed).
+                self.pre = self._pre_phase(next_k, t_start + (next_k - 1) * self.Ts)
+            self._record(rec)
+            k = next_k
 
-    def summary(self, realtime_refused=(), **extra) -> dict:
-        return self.stats.summary(extra={"realtime_refused": list(realtime_refused), "key_bits": self.crypto.pk.bits,
-                                         "controller": self.design.kind, **extra})
+    def summary(self, rt_state=None, **extra) -> dict:
+        rt = {"fifo": rt_state.fifo, "wait": rt_state.wait, "refused": list(rt_state.refused)} if rt_state else None
+        return self.stats.summary(extra={"realtime": rt, "key_bits": self.crypto.pk.bits, "controller": self.design.kind, **extra})
 
 
 def _order(c: Component):

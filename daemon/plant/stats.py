@@ -122,6 +122,9 @@ class RunStats:
             "latency_ms": quantiles(self.rings["latency_ms"].values()),
             "cycle_ms": quantiles(self.rings["cycle_ms"].values()),
             "phase_ms": {name: quantiles(self.rings[name].values()) for name in PHASES},
+            # How much of the period each phase uses, at its median and its p99 (fractions of T_s).
+            "share_of_period": {name: {q: (v / (1e3 * self.period_s) if v is not None else None) for q, v in quantiles(self.rings[name].values()).items() if q != "max"}
+                                for name in ("latency_ms", "cycle_ms", *PHASES[:-1])},
             "detections": [e.as_dict(self.period_s) for e in eps if e.kind in (FaultKind.BOTTOM, FaultKind.CONSISTENCY)],
             "fault_episodes": [e.as_dict(self.period_s) for e in eps],
             "fault_episodes_total": self.episodes.total,
