@@ -229,8 +229,12 @@ class Mitm:
             dst.close()
 
     def _pump_replies(self, src, dst, cols_of) -> None:
-        """Read replies as they come (timestamped on arrival); a second thread sends each when due."""
+        """Read replies as they come (timestamped on arrival).  A frame due now goes straight on;
+        one held back (``delay``), and every frame behind it, goes through a sender thread that
+        sends each when due, so the order of frames is kept."""
         out: queue.SimpleQueue = queue.SimpleQueue()
+        lock = threading.Lock()
+        pending = [0]
 
         def sender():
             while True:
@@ -244,13 +248,25 @@ class Mitm:
                         dst.sendall(f)
                 except OSError:
                     return
+                finally:
+                    with lock:
+                        pending[0] -= 1
 
         threading.Thread(target=sender, daemon=True).start()
         try:
             while True:
                 head, payload = _read(src)
                 due, frames = self._reply(head, payload, cols_of, time.monotonic())
-                if frames:
+                if not frames:
+                    continue
+                with lock:
+                    direct = pending[0] == 0 and due <= time.monotonic()
+                    if not direct:
+                        pending[0] += 1
+                if direct:
+                    for f in frames:
+                        dst.sendall(f)
+                else:
                     out.put((due, frames))
         except (OSError, protocol.ProtocolError, ConnectionError):
             out.put(None)
