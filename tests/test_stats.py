@@ -22,7 +22,7 @@ def test_summary_counts_zeroed_cycles_by_reason_late_starts_and_misses():
     for rec in (_rec(0), _rec(1, jitter=1.5), _rec(2, jitter=30.0, faults=[TIMEOUT_U]), _rec(3, faults=[BOTTOM]),
                 _rec(4, faults=[TIMEOUT_PRE, TIMEOUT_U])):  # two timeouts in one period: one miss
         s.add(rec)
-    s.skipped(1)
+    s.skipped(5, 1)
     out = s.summary()
     assert out["late_starts_over_1ms"] == 2
     assert out["zeroed_cycles"] == 3 and out["zeroed_by_reason"] == {"bottom": 1, "timeout": 2}
@@ -36,7 +36,7 @@ def test_the_miss_fraction_cannot_exceed_one():
     s = RunStats(0.01)
     for k in range(10):
         s.add(_rec(k, faults=[TIMEOUT_PRE, TIMEOUT_U, Fault(FaultKind.OVERRUN, Phase.SCHEDULE)]))
-    s.skipped(5)
+    s.skipped(10, 5)
     assert s.summary()["deadline_miss_fraction"] == 1.0
 
 
@@ -46,6 +46,13 @@ def test_rho_over_cycles_200_to_999():
         s.add(_rec(k, y=0.001 if k >= 200 else 0.5))
     out = s.summary()
     assert out["rho_samples"] == 800 and abs(out["rho"] - 0.001) < 1e-15
+    # a run whose last periods were skipped after an overrun still covers the window
+    s = RunStats(0.01)
+    for k in range(998):
+        s.add(_rec(k, y=0.002))
+    assert s.summary()["rho"] is None
+    s.skipped(998, 2)
+    assert s.summary()["rho"] == pytest.approx(0.002) and s.summary()["rho_samples"] == 798
 
 
 def test_one_detection_per_component_and_episode():

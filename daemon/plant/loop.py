@@ -532,7 +532,7 @@ class PlantLoop:
                 _Output(self, rec).fail(Fault(FaultKind.OVERRUN, Phase.SCHEDULE, detail="the cycle ended after the next period began",
                                               known_at=next_deadline))
                 next_k = int(math.floor((self.now() - t_start) / self.Ts)) + 1
-                self.stats.skipped(next_k - k - 1)
+                self.stats.skipped(k + 1, next_k - k - 1)
                 if self.metrics is not None:
                     self.metrics.overrun(next_k - k - 1, newly_missed=not missed, zeroed_by_it=first)
                 # The pre-evaluation was for a skipped cycle: redo it in the time left before the

@@ -14,7 +14,8 @@ Definitions (the summary's keys):
                             reply, its deadline) to its 0 A write: p50, p99, max
     detections              ⊥ and consistency episodes, one per component (record.py defines an
                             episode); ``fault_episodes`` every episode of any kind
-    rho                     ρ(e) over cycles 200…999 (2 s to 10 s), when the run reached cycle 999
+    rho                     ρ(e) over cycles 200…999 (2 s to 10 s), when the run's schedule reached
+                            period 999; a skipped period has no sample and is left out of the mean
 
 Quantiles are over the latest `WINDOW` cycles (all of them in any run of under 27 minutes).
 """
@@ -67,7 +68,7 @@ class RunStats:
 
     def add(self, rec: CycleRecord) -> None:
         self.cycles += 1
-        self.last_k = rec.k
+        self.last_k = max(self.last_k, rec.k)
         if rec.timed_out:
             self.missed_cycles += 1
         if any(f.kind is FaultKind.OVERRUN for f in rec.faults):
@@ -92,8 +93,10 @@ class RunStats:
             rings[name].add(getattr(rec, name))
         self.episodes.add(rec)
 
-    def skipped(self, n: int) -> None:
+    def skipped(self, first_k: int, n: int) -> None:
+        """Periods first_k … first_k + n − 1 were skipped (no sample, no record)."""
         self.skipped_periods += n
+        self.last_k = max(self.last_k, first_k + n - 1)
 
     def finish(self) -> None:
         self.episodes.close_all()
