@@ -232,8 +232,8 @@ def test_a_failing_run_still_leaves_its_log_and_summary(tmp_path, monkeypatch):
     real_cycle = plant_loop.PlantLoop.cycle
 
     def cycle_that_breaks(self, k, t_sched):
-        if k == 50:
-            raise RuntimeError("simulated bug in the loop")
+        if k >= 50:  # (≥: on a busy machine period 50 itself may be skipped after an overrun)
+            raise RuntimeError(f"simulated bug in the loop at cycle {k}")
         return real_cycle(self, k, t_sched)
 
     monkeypatch.setattr(plant_loop.PlantLoop, "cycle", cycle_that_breaks)
@@ -241,9 +241,10 @@ def test_a_failing_run_still_leaves_its_log_and_summary(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="simulated bug"):
         run_cmd.run(cfg, tmp_path / "out", duration=2.0)
     rows = rows_of(tmp_path / "out" / "log.csv")
-    assert [int(r["k"]) for r in rows][-1] == 49 and len(rows) >= 45  # every cycle before the failure
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert summary["failed"] and summary["cycles"] == len(rows)
+    assert int(rows[-1]["k"]) < 50 and len(rows) >= 40  # every cycle before the failure ...
+    assert summary["failed"] and summary["cycles"] == len(rows)  # ... is in the log and the summary
+    assert len(rows) + summary["skipped_periods"] >= 50
     assert summary["controller_exit_code"] == 0  # and the controller was stopped cleanly
 
 
@@ -263,10 +264,15 @@ def test_an_overrun_writes_zero_at_once_and_counts_every_skipped_period(tmp_path
             super()._write_current_hw(amperes)
 
     class StallingMetrics:
-        """Stalls 35 ms after cycle 40 is complete: only the overrun path can react to it."""
+        """Stalls 35 ms after cycle 40 (or the first after it, should 40 be skipped) is complete:
+        only the overrun path can react to it."""
+
+        stalled_at = None
 
         def cycle_done(self, rec):
-            if rec.k == 40:
+            if rec.k >= 40 and self.stalled_at is None:
+                self.stalled_at = rec.k
+                self.reads_then = RecordingDriver.reads
                 time.sleep(0.035)
 
         def overrun(self, skipped, newly_missed=True, zeroed_by_it=True):
@@ -286,12 +292,13 @@ def test_an_overrun_writes_zero_at_once_and_counts_every_skipped_period(tmp_path
     finally:
         ctl.stop()
     ks = [int(r["k"]) for r in rows_of(tmp_path / "log.csv")]
-    after = ks[ks.index(40) + 1]
-    assert after - 40 - 1 >= 3 and metrics.skipped == after - 40 - 1  # the swallowed periods have no row ...
-    assert summary["overruns"] >= 1 and summary["deadline_misses"] >= after - 40 - 1  # ... and each is a miss
-    assert summary["skipped_periods"] >= after - 40 - 1
-    # cycle 40 (the 41st read) wrote its current, then 0 A came before the next cycle's read
-    during = [a for n, a in RecordingDriver.writes if n == 41]
+    k0 = metrics.stalled_at
+    after = ks[ks.index(k0) + 1]
+    assert after - k0 - 1 >= 3 and metrics.skipped == after - k0 - 1  # the swallowed periods have no row ...
+    assert summary["overruns"] >= 1 and summary["deadline_misses"] >= after - k0 - 1  # ... and each is a miss
+    assert summary["skipped_periods"] >= after - k0 - 1
+    # the stalled cycle wrote its current, then 0 A came before the next cycle's read
+    during = [a for n, a in RecordingDriver.writes if n == metrics.reads_then]
     assert during[0] != 0.0 and during[-1] == 0.0
 
 

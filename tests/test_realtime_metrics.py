@@ -103,9 +103,13 @@ def test_fifo_where_allowed_else_a_clear_fall_back(caplog):
             " spin_before_deadline_s=0.0005)\n"
             "s = realtime.apply(rt); print(s.fifo, s.spin)")
     for drop_privilege in (False, True):
-        pre = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "--"] if drop_privilege else []
-        if drop_privilege and (os.geteuid() != 0 or not __import__("shutil").which("setpriv")):
-            continue
+        # without privilege: root with every capability dropped (files stay readable; FIFO needs
+        # CAP_SYS_NICE or an RLIMIT_RTPRIO, which the child sets to 0)
+        pre = ["setpriv", "--inh-caps=-all", "--bounding-set=-all", "--"] if drop_privilege else []
+        if drop_privilege:
+            if os.geteuid() != 0 or not __import__("shutil").which("setpriv"):
+                continue
+            code = "import resource; resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))\n" + code
         r = subprocess.run(pre + [sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
         fifo, spin = r.stdout.split()

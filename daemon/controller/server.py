@@ -29,9 +29,9 @@ from khe_stage.daemon.khe.types import BOTTOM
 
 log = logging.getLogger("khe_stage.controller")
 
-# A frame whose header has arrived must be complete within this time, or the peer is dropped:
-# a stalled client must not hang the server.
-FRAME_COMPLETION_TIMEOUT_S = 1.0
+# A frame that has begun must be complete within this time (however its bytes trickle in), or the
+# peer is dropped: a stalled client must not hang the server.
+FRAME_COMPLETION_TIMEOUT_S = 0.5
 # Randomizers prepared between two looks at the socket (each costs ~6 exponentiations).
 REFILL_CHUNK = 4
 
@@ -95,6 +95,7 @@ class ControllerServer:
                 if not r:
                     continue
                 conn, _ = srv.accept()
+                address.tune(conn)
                 log.info("plant connected")
                 try:
                     self._serve(conn)
@@ -125,28 +126,38 @@ class ControllerServer:
         spin = self.spin
         last_seq = -1
         hello = None
+        # No lock-out: a peer must say HELLO soon after connecting, and then send a complete frame
+        # at least every idle_timeout_s; else it is dropped and the next one (queued) is served.
+        t = self.cfg["transport"]
+        give_up = time.monotonic() + t["hello_timeout_s"]
         while not self._stop:
+            if time.monotonic() > give_up:
+                log.warning("dropping peer: %s", "no HELLO within %g s" % t["hello_timeout_s"] if hello is None
+                            else "no request for %g s" % t["idle_timeout_s"])
+                return
             r, _, _ = select.select([conn], [], [], 0.0)
             # Idle time: prepare the next randomizers a few at a time, going back to the socket
             # between chunks so a request never waits behind precomputation.
             while not r and not self.engine.refill(budget=REFILL_CHUNK):
                 r, _, _ = select.select([conn], [], [], 0.0)
             if not r:
-                r = _wait_readable(conn, 0.2, spin)
+                r = _wait_readable(conn, max(0.0, min(0.2, give_up - time.monotonic())), spin)
             if self.notifier:
                 self.notifier.watchdog()
             if not r:
                 continue
-            conn.settimeout(FRAME_COMPLETION_TIMEOUT_S)
             try:
-                ftype, seq, payload = protocol.read_frame(conn, self.max_frame)
+                ftype, seq, payload = protocol.read_frame(conn, self.max_frame, time.monotonic() + FRAME_COMPLETION_TIMEOUT_S)
             except protocol.PeerClosed:
                 return
             except protocol.ProtocolError as exc:
                 self._send_error(conn, 0, exc.code, str(exc))
                 return  # framing is lost: drop this plant, accept the next
-            except (socket.timeout, OSError) as exc:
-                log.warning("dropping plant: %s", exc.__class__.__name__)
+            except socket.timeout:
+                log.warning("dropping peer: a frame not complete within %g s", FRAME_COMPLETION_TIMEOUT_S)
+                return
+            except OSError as exc:
+                log.info("peer gone: %s", exc.strerror or exc.__class__.__name__)
                 return
             try:
                 if ftype == protocol.HELLO:
@@ -162,8 +173,10 @@ class ControllerServer:
                     raise protocol.ProtocolError(protocol.E_TYPE, f"unknown frame type 0x{ftype:02x}")
             except protocol.ProtocolError as exc:
                 self._send_error(conn, seq, exc.code, str(exc))
-                if exc.fatal:
-                    return
+                if exc.fatal or ftype == protocol.HELLO:
+                    return  # a refused HELLO ends the connection: it never goes on under an old key set
+            if hello is not None:
+                give_up = time.monotonic() + t["idle_timeout_s"]
 
     def _hello(self, conn, seq: int, payload: bytes):
         h = protocol.Hello.unpack(payload)

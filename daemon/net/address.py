@@ -1,8 +1,9 @@
 """Controller addresses (`unix:PATH`, `tcp:HOST:PORT`) and the sockets behind them, in one place.
 
 Both ends and the attack proxy use these: the server `listen`s, the plant and the proxy `connect`.
-TCP sockets get TCP_NODELAY: a reply is several small frames, and Nagle's algorithm would hold
-each one back waiting for the ACK of the previous.
+TCP sockets, at both ends (`tune`), get TCP_NODELAY — a reply is several small frames, and Nagle's
+algorithm would hold each one back until the previous one's ACK, ~40 ms on Linux loopback — and
+keepalive probes.
 """
 from __future__ import annotations
 
@@ -31,7 +32,13 @@ def _family(kind: str, where) -> int:
     return socket.AF_INET6 if ":" in where[0] else socket.AF_INET
 
 
-def listen(address: str, backlog: int = 4) -> socket.socket:
+# Connections waiting while the controller serves a plant.  A queued peer's connect succeeds at
+# once (the kernel completes it), and its HELLO is answered when the current plant leaves or is
+# dropped (`transport.idle_timeout_s`); beyond the backlog, connects are refused (EAGAIN on Unix).
+BACKLOG = 16
+
+
+def listen(address: str, backlog: int = BACKLOG) -> socket.socket:
     """A listening socket at ``address`` (a stale Unix socket file from an earlier run is replaced)."""
     kind, where = parse_address(address)
     s = socket.socket(_family(kind, where), socket.SOCK_STREAM)
@@ -49,6 +56,17 @@ def listen(address: str, backlog: int = 4) -> socket.socket:
     return s
 
 
+def tune(s: socket.socket) -> None:
+    """TCP only: no Nagle delay, and keepalive probes so that a vanished peer's half-open
+    connection is found within a few seconds (idle 1 s, then 1 s apart, 3 probes)."""
+    if s.family in (socket.AF_INET, socket.AF_INET6):
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+        for name, value in (("TCP_KEEPIDLE", 1), ("TCP_KEEPINTVL", 1), ("TCP_KEEPCNT", 3)):
+            if hasattr(socket, name):
+                s.setsockopt(socket.IPPROTO_TCP, getattr(socket, name), value)
+
+
 def connect(address: str, timeout_s: float) -> socket.socket:
     """A connected stream socket to ``address`` (blocking, with ``timeout_s`` set); OSError if not."""
     kind, where = parse_address(address)
@@ -56,8 +74,7 @@ def connect(address: str, timeout_s: float) -> socket.socket:
     try:
         s.settimeout(timeout_s)
         s.connect(where)
-        if kind == "tcp":
-            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        tune(s)
     except OSError:
         s.close()
         raise

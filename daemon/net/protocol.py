@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import socket
 import struct
+import time
 from dataclasses import dataclass
 
 from gmpy2 import mpz
@@ -84,9 +85,17 @@ def frame(ftype: int, seq: int, payload: bytes = b"") -> bytes:
     return HEADER.pack(MAGIC, VERSION, ftype, seq & 0xFFFFFFFF, len(payload)) + payload
 
 
-def _recv_exact(sock: socket.socket, n: int, buf: bytearray | None = None) -> bytes:
+def _recv_exact(sock: socket.socket, n: int, deadline: float | None = None) -> bytes:
+    """n bytes, or PeerClosed / ProtocolError(E_TRUNCATED); with ``deadline`` (time.monotonic
+    seconds) the whole read must finish by then (socket.timeout otherwise), however the bytes
+    trickle in."""
     out = bytearray()
     while len(out) < n:
+        if deadline is not None:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise socket.timeout(f"{len(out)} of {n} bytes by the deadline")
+            sock.settimeout(left)
         chunk = sock.recv(n - len(out))
         if not chunk:
             if out:
@@ -96,15 +105,16 @@ def _recv_exact(sock: socket.socket, n: int, buf: bytearray | None = None) -> by
     return bytes(out)
 
 
-def read_frame(sock: socket.socket, max_bytes: int) -> tuple[int, int, bytes]:
-    """(type, seq, payload) of the next frame; blocks subject to the socket's timeout."""
-    magic, version, ftype, seq, length = HEADER.unpack(_recv_exact(sock, HEADER.size))
+def read_frame(sock: socket.socket, max_bytes: int, deadline: float | None = None) -> tuple[int, int, bytes]:
+    """(type, seq, payload) of the next frame; with ``deadline`` the whole frame must have
+    arrived by then (socket.timeout otherwise), else subject to the socket's own timeout."""
+    magic, version, ftype, seq, length = HEADER.unpack(_recv_exact(sock, HEADER.size, deadline))
     if magic != MAGIC or version != VERSION:
         raise ProtocolError(E_MAGIC, f"bad magic or version ({magic!r}, {version})")
     if length > max_bytes:
         raise ProtocolError(E_TOO_LARGE, f"frame of {length} bytes exceeds the cap of {max_bytes}")
     try:
-        payload = _recv_exact(sock, length) if length else b""
+        payload = _recv_exact(sock, length, deadline) if length else b""
     except PeerClosed:
         raise ProtocolError(E_TRUNCATED, "connection closed before the payload") from None
     return ftype, seq, payload

@@ -159,7 +159,11 @@ SCHEMA = Section(
         "transport": Section(
             {
                 "address": Key("address", "controller address: unix:PATH or tcp:HOST:PORT", "unix:/run/khe-stage/controller.sock"),
-                "max_frame_bytes": Key("int", "hard cap on one frame", 1 << 20, "bytes", min=1024, max=1 << 26),
+                "max_frame_bytes": Key("int", "hard cap on one frame's payload", 1 << 20, "bytes", min=1024, max=1 << 26),
+                "hello_timeout_s": Key("float", "controller: a peer that has not completed HELLO this long after connecting is dropped",
+                                       0.5, "s", min=0.01, max=60),
+                "idle_timeout_s": Key("float", "controller: a plant that sends no complete frame for this long is dropped (the next "
+                                      "queued peer is then served); longer than a warm-up or a short host stall", 1.0, "s", min=0.05, max=600),
             }
         ),
         "daemon": Section(

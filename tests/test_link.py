@@ -1,0 +1,135 @@
+"""The controller link: no lock-out by an idle, dribbling or stopped peer; the loop over TCP."""
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from helpers import start_controller, write_config
+from khe_stage.daemon.net import protocol
+from khe_stage.daemon.ops import config
+from khe_stage.daemon.plant.service import make_plant_loop
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _connect(address: str) -> socket.socket:
+    from khe_stage.daemon.net import address as net_address
+
+    return net_address.connect(address, 5.0)
+
+
+def _run_daemon(cfg_path, seconds=1.0):
+    cfg = config.load(cfg_path)
+    loop, _ = make_plant_loop(cfg, None)
+    with loop.driver:
+        summary = loop.run(seconds)
+    return summary
+
+
+def _hello(cfg_path) -> bytes:
+    from khe_stage.daemon.khe import keyfiles
+
+    cfg = config.load(cfg_path)
+    pk = keyfiles.load_public_key(cfg["keys"]["public"])
+    return protocol.frame(protocol.HELLO, 0, protocol.Hello(pk.width, 6, 7, pk.fingerprint()).pack())
+
+
+@pytest.mark.parametrize("holder", ["idle", "hello_then_idle", "dribbler", "stopped"])
+def test_a_stalled_peer_cannot_lock_the_plant_out(tmp_path, keyset, holder):
+    cfg_path = write_config(tmp_path, keyset=keyset, reference={"profile": "steps", "steps": [[0.0, 0.01]]})
+    ctl = start_controller(tmp_path, cfg_path)
+    address = config.load(cfg_path)["transport"]["address"]
+    stop = threading.Event()
+    proc = None
+    try:
+        if holder == "stopped":  # a whole process, frozen after its HELLO, connection open
+            code = ("import socket, sys, os, signal\n"
+                    "s = socket.socket(socket.AF_UNIX); s.connect(sys.argv[1]); s.sendall(bytes.fromhex(sys.argv[2]))\n"
+                    "s.recv(100); os.kill(os.getpid(), signal.SIGSTOP)\n")
+            proc = subprocess.Popen([sys.executable, "-c", code, address[len("unix:"):], _hello(cfg_path).hex()])
+            time.sleep(0.3)
+        else:
+            s = _connect(address)
+            if holder == "hello_then_idle":
+                s.sendall(_hello(cfg_path))
+                assert protocol.read_frame(s, 1 << 20)[0] == protocol.HELLO_OK
+            if holder == "dribbler":
+                frame = _hello(cfg_path)
+
+                def dribble():  # one byte every 0.3 s: each byte would have restarted a per-recv timeout
+                    for b in frame:
+                        if stop.wait(0.3):
+                            return
+                        try:
+                            s.send(bytes([b]))
+                        except OSError:
+                            return
+
+                threading.Thread(target=dribble, daemon=True).start()
+        summary = _run_daemon(cfg_path, 1.0)  # connects while the slot is held, then runs
+        # it connected once the holder was dropped, and ran (before, it ran 0 cycles); a busy
+        # machine may still skip or zero some
+        assert summary["cycles"] >= 50 and summary["zeroed_cycles"] <= 0.3 * summary["cycles"]
+        assert "dropping peer" in ctl.tail(50)
+    finally:
+        stop.set()
+        if proc is not None:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+        assert ctl.stop() == 0
+
+
+def test_a_refused_hello_closes_the_connection(tmp_path, keyset):
+    cfg_path = write_config(tmp_path, keyset=keyset)
+    ctl = start_controller(tmp_path, cfg_path)
+    try:
+        s = _connect(config.load(cfg_path)["transport"]["address"])
+        s.sendall(_hello(cfg_path))
+        assert protocol.read_frame(s, 1 << 20)[0] == protocol.HELLO_OK
+        wrong = protocol.frame(protocol.HELLO, 1, protocol.Hello(16, 6, 7, "0" * 16).pack())
+        s.sendall(wrong)
+        ftype, _, payload = protocol.read_frame(s, 1 << 20)
+        assert ftype == protocol.ERROR and protocol.parse_error(payload)[0] == protocol.E_KEYSET
+        assert s.recv(1) == b""  # closed: it does not go on serving under the first key set
+    finally:
+        ctl.stop()
+
+
+def test_the_loop_runs_over_tcp(tmp_path, keyset):
+    port = _free_port()
+    cfg_path = write_config(tmp_path, keyset=keyset, transport={"address": f"tcp:127.0.0.1:{port}"})
+    ctl = start_controller(tmp_path, cfg_path)
+    try:
+        summary = _run_daemon(cfg_path, 1.5)
+    finally:
+        ctl.stop()
+    # the replies arrive (every part within its deadline in most cycles), not how fast
+    assert summary["cycles"] >= 75 and summary["zeroed_cycles"] <= 0.3 * summary["cycles"]
+    assert summary["latency_ms"]["p50"] < 6.0  # the u row came back before its 6 ms deadline
+
+
+def test_tcp_sockets_have_nodelay_and_keepalive_on_both_ends():
+    from khe_stage.daemon.net import address
+
+    port = _free_port()
+    srv = address.listen(f"tcp:127.0.0.1:{port}")
+    try:
+        c = address.connect(f"tcp:127.0.0.1:{port}", 2.0)
+        a, _ = srv.accept()
+        address.tune(a)
+        for s in (a, c):
+            assert s.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1
+            assert s.getsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE) == 1
+        a.close()
+        c.close()
+    finally:
+        srv.close()
