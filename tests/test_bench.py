@@ -40,3 +40,21 @@ def test_bench_wakeup_reports_both_waits_both_ways():
             assert 0 <= s["over_1ms"] <= 30
     # a round trip to another process cannot take zero time
     assert r["socket_rtt_us"]["spin"]["p50"] > 0
+
+
+def test_bench_link_reports_unix_and_tcp_side_by_side(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from helpers import write_config
+
+    cfg = write_config(tmp_path)
+    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "bench-link", "--config", str(cfg), "--samples", "20"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    for name in ("unix", "tcp"):
+        for key in ("u_row_ms", "all_parts_ms"):
+            assert 0 < out[name][key]["p50"] <= out[name][key]["p99"]
+    assert out["ratio_tcp_over_unix"]["all_parts_ms"] > 0

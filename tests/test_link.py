@@ -35,12 +35,17 @@ def _run_daemon(cfg_path, seconds=1.0):
     return summary
 
 
-def _hello(cfg_path) -> bytes:
+def _hello_of(cfg_path) -> protocol.Hello:
+    from khe_stage.daemon.encrypted.matrix import EncryptedMatrix
     from khe_stage.daemon.khe import keyfiles
 
     cfg = config.load(cfg_path)
     pk = keyfiles.load_public_key(cfg["keys"]["public"])
-    return protocol.frame(protocol.HELLO, 0, protocol.Hello(pk.width, 6, 7, pk.fingerprint()).pack())
+    return protocol.Hello.of(pk, EncryptedMatrix.load(cfg["keys"]["enc_phi"], pk))
+
+
+def _hello(cfg_path) -> bytes:
+    return protocol.frame(protocol.HELLO, 0, _hello_of(cfg_path).pack())
 
 
 @pytest.mark.parametrize("holder", ["idle", "hello_then_idle", "dribbler", "stopped"])
@@ -95,7 +100,9 @@ def test_a_refused_hello_closes_the_connection(tmp_path, keyset):
         s = _connect(config.load(cfg_path)["transport"]["address"])
         s.sendall(_hello(cfg_path))
         assert protocol.read_frame(s, 1 << 20)[0] == protocol.HELLO_OK
-        wrong = protocol.frame(protocol.HELLO, 1, protocol.Hello(16, 6, 7, "0" * 16).pack())
+        import dataclasses
+
+        wrong = protocol.frame(protocol.HELLO, 1, dataclasses.replace(_hello_of(cfg_path), fingerprint="0" * 16).pack())
         s.sendall(wrong)
         ftype, _, payload = protocol.read_frame(s, 1 << 20)
         assert ftype == protocol.ERROR and protocol.parse_error(payload)[0] == protocol.E_KEYSET
@@ -133,3 +140,72 @@ def test_tcp_sockets_have_nodelay_and_keepalive_on_both_ends():
         c.close()
     finally:
         srv.close()
+
+
+def test_a_controller_serving_another_gamma_or_encoding_is_refused_naming_the_key(tmp_path, keyset, caplog):
+    """The bug this binds: an Enc(Φ̄) made with γΦ = 1e14 served to a plant configured with 1e15
+    decoded every ǔ ten times too small, with valid tags and no fault."""
+    from khe_stage.daemon.encrypted.matrix import encrypt_matrix
+    from khe_stage.daemon.khe import keyfiles
+    from khe_stage.daemon.plant.service import make_plant_loop
+
+    plant_cfg = write_config(tmp_path, keyset=keyset)
+    ctl_dir = tmp_path / "ctl"
+    ctl_dir.mkdir()
+    ctl_cfg = write_config(ctl_dir, keyset=None, crypto={"gamma_phi": 1e14},
+                           transport={"address": config.load(plant_cfg)["transport"]["address"]})
+    c = config.load(ctl_cfg)
+    c["keys"] = dict(config.load(plant_cfg)["keys"], enc_phi=str(ctl_dir / "phi14.json"))
+    pk = keyfiles.load_public_key(c["keys"]["public"])
+    encrypt_matrix(pk, config.controller_design(c).Phi.tolist(), 1e14).save(ctl_dir / "phi14.json")
+    import yaml
+
+    doc = yaml.safe_load(ctl_cfg.read_text())
+    doc["keys"] = {k: v for k, v in c["keys"].items()}
+    ctl_cfg.write_text(yaml.safe_dump(doc))
+    ctl = start_controller(ctl_dir, ctl_cfg)
+    try:
+        loop, _ = make_plant_loop(config.load(plant_cfg), None)
+        with caplog.at_level("ERROR", logger="khe_stage.daemon"), loop.driver:
+            summary = loop.run(0.3, connect_timeout_s=1.0)
+    finally:
+        ctl.stop()
+    assert summary["cycles"] == 0 or summary["zeroed_cycles"] == summary["cycles"]  # never actuated from it
+    assert "crypto.gamma_phi" in caplog.text and "refused" in caplog.text
+
+
+def test_the_controller_refuses_an_enc_phi_made_with_another_gain(tmp_path, keyset):
+    import subprocess as sp
+
+    from khe_stage.daemon.encrypted.matrix import encrypt_matrix
+    from khe_stage.daemon.khe import keyfiles
+
+    cfg_path = write_config(tmp_path, keyset=keyset)
+    cfg = config.load(cfg_path)
+    pk = keyfiles.load_public_key(cfg["keys"]["public"])
+    encrypt_matrix(pk, config.controller_design(cfg).Phi.tolist(), 1e20).save(cfg["keys"]["enc_phi"])
+    from khe_stage.tools.run_cmd import controller_config
+
+    r = sp.run([sys.executable, "-m", "khe_stage.tools.cli", "controller", "--config", str(controller_config(cfg, tmp_path / "c.yaml"))],
+               capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "crypto.gamma_phi" in r.stderr and "γΦ = 100000000000000000000" in r.stderr
+
+
+def test_hello_round_trips_and_an_old_version_is_refused_clearly(tmp_path, keyset):
+    h = _hello_of(write_config(tmp_path, keyset=keyset))
+    assert protocol.Hello.unpack(h.pack()) == h and h.mismatch(h) is None
+    import dataclasses
+    from fractions import Fraction
+
+    other = dataclasses.replace(h, gamma_phi=Fraction(10) ** 14)
+    assert "crypto.gamma_phi" in h.mismatch(other)
+    ctl = start_controller(tmp_path, tmp_path / "config.yaml")
+    try:
+        s = _connect(config.load(tmp_path / "config.yaml")["transport"]["address"])
+        old = protocol.HEADER.pack(protocol.MAGIC, 1, protocol.HELLO, 0, 20) + bytes(20)
+        s.sendall(old)
+        ftype, _, payload = protocol.read_frame(s, 1 << 20)
+        code, msg = protocol.parse_error(payload)
+        assert ftype == protocol.ERROR and code == protocol.E_MAGIC and "version 1 is not supported" in msg and "version 2" in msg
+    finally:
+        ctl.stop()

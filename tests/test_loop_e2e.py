@@ -148,16 +148,18 @@ def test_garbage_oversized_truncated_and_out_of_sequence_frames(tmp_path, keyset
         assert _closed(s)
 
         s = _raw(tmp_path)
-        s.sendall(struct.pack(">2sBBII", b"KS", 1, protocol.EVAL, 1, 1 << 30))  # 1 GiB frame announced
+        s.sendall(struct.pack(">2sBBII", b"KS", protocol.VERSION, protocol.EVAL, 1, 1 << 30))  # 1 GiB frame announced
         _expect_error(s, protocol.E_TOO_LARGE)
         assert _closed(s)
 
         s = _raw(tmp_path)
-        s.sendall(struct.pack(">2sBBII", b"KS", 1, protocol.EVAL, 1, 100) + b"x" * 10)
+        s.sendall(struct.pack(">2sBBII", b"KS", protocol.VERSION, protocol.EVAL, 1, 100) + b"x" * 10)
         s.close()  # truncated: the server must just drop it
 
         s = _raw(tmp_path)
-        hello = protocol.Hello(pk.width, 6, 7, pk.fingerprint())
+        from khe_stage.daemon.encrypted.matrix import EncryptedMatrix
+
+        hello = protocol.Hello.of(pk, EncryptedMatrix.load(cfg["keys"]["enc_phi"], pk))
         s.sendall(protocol.frame(protocol.HELLO, 0, hello.pack()))
         assert protocol.read_frame(s, 1 << 20)[0] == protocol.HELLO_OK
         s.sendall(protocol.frame(protocol.EVAL, 5, b"\x01\x05\x01\x06" + b"short"))  # malformed payload

@@ -23,6 +23,7 @@ COMMANDS = {
     "bench": ("bench", "add_arguments", "main", "time Enc / Eval / Dec+ for the paper's Φ (textbook vs optimized)"),
     "bench-metrics": ("bench_metrics", "add_arguments", "main", "cost of the metric updates on the loop's thread, with and without a scraper"),
     "bench-wakeup": ("bench_wakeup", "add_arguments", "main", "how late this machine wakes a blocked vs a spinning process (choice of realtime.wait)"),
+    "bench-link": ("bench_link", "add_arguments", "main", "reply times of the controller over a Unix socket and over TCP, side by side"),
     "experiment": ("experiment", "add_arguments", "main", "the paper's experiments on the simulated stage, with figures and report.md"),
     "attack": ("attack", "add_arguments", "main", "EXPERIMENT ONLY: falsify an Enc(Φ̄) component through the controller's attack interface"),
     "mitm": ("mitm", "add_arguments", "main", "EXPERIMENT ONLY: man-in-the-middle proxy between daemon and controller"),

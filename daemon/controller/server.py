@@ -22,6 +22,7 @@ from pathlib import Path
 
 from khe_stage.daemon.khe import keyfiles
 from khe_stage.daemon.net import address, protocol
+from khe_stage.daemon.encrypted import encoder
 from khe_stage.daemon.encrypted.engines import ControllerEngine
 from khe_stage.daemon.encrypted.matrix import EncryptedMatrix
 from khe_stage.daemon.errors import UserError
@@ -53,6 +54,11 @@ class ControllerServer:
             enc_phi = EncryptedMatrix.load(keys["enc_phi"], self.pk)
         except ValueError as exc:
             raise UserError(str(exc)) from None
+        configured = encoder.as_gain(cfg["crypto"]["gamma_phi"])
+        if enc_phi.gamma != configured:
+            raise UserError(f"{keys['enc_phi']}: Enc(Φ̄) was made with γΦ = {enc_phi.gamma}, but crypto.gamma_phi is {configured}: "
+                            "re-run khe-stage encrypt-phi, or fix the config")
+        self.hello = protocol.Hello.of(self.pk, enc_phi)  # of the file as served (an attack changes the engine's copy only)
         self.engine = ControllerEngine(self.pk, skh, enc_phi)
         self.max_frame = cfg["transport"]["max_frame_bytes"]
         self.address = cfg["transport"]["address"]
@@ -180,10 +186,10 @@ class ControllerServer:
 
     def _hello(self, conn, seq: int, payload: bytes):
         h = protocol.Hello.unpack(payload)
-        mine = protocol.Hello(self.pk.width, self.engine.m, self.engine.n, self.pk.fingerprint())
-        if h != mine:
-            raise protocol.ProtocolError(protocol.E_KEYSET, f"plant has {h}, controller has {mine}")
-        conn.sendall(protocol.frame(protocol.HELLO_OK, seq, mine.pack()))
+        why = self.hello.mismatch(h)
+        if why is not None:
+            raise protocol.ProtocolError(protocol.E_KEYSET, f"refused by the controller: {why}")
+        conn.sendall(protocol.frame(protocol.HELLO_OK, seq, self.hello.pack()))
         return h
 
     def _eval(self, conn, seq: int, payload: bytes) -> None:

@@ -20,7 +20,9 @@ from khe_stage.daemon.plant.record import Component
 
 
 class ConsistencyCheck:
-    def __init__(self, pk, skd, enc_phi, expected_phi=None):
+    def __init__(self, pk, skd, enc_phi, expected_phi=None, gamma_phi=None):
+        """``expected_phi`` is re-encoded with ``gamma_phi``, the *configured* γΦ (default: the
+        file's own), so a file made with another gain is refused, not re-encoded to match."""
         self.p = pk.p
         self.phi_bar = {}
         for i, row in enumerate(enc_phi.cts):
@@ -31,7 +33,7 @@ class ConsistencyCheck:
                         raise UserError(f"Enc(Φ̄) component ({i + 1}, {j + 1}, {t + 1}) does not decrypt: the file is falsified")
                     self.phi_bar[(i, j, t)] = m
         if expected_phi is not None:
-            g = enc_phi.gamma
+            g = encoder.as_gain(gamma_phi) if gamma_phi is not None else enc_phi.gamma
             for i, row in enumerate(expected_phi):
                 for j, v in enumerate(row):
                     if encoder.ecd(float(v), g, pk.p) != (self.phi_bar[(i, j, 0)], self.phi_bar[(i, j, 1)]):

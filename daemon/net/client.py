@@ -58,6 +58,9 @@ class ControllerClient:
             ftype, _, payload = self._read(deadline, 0)
             if ftype != protocol.HELLO_OK:
                 raise ControllerRefused(f"HELLO refused: {payload!r}")
+            why = self.hello.mismatch(protocol.Hello.unpack(payload))
+            if why is not None:
+                raise ControllerRefused(f"refused by the plant: {why}")
         except (OSError, ReplyTimeout, ControllerRefused, protocol.ProtocolError) as exc:
             self.close()
             if s is not None:
@@ -118,7 +121,8 @@ class ControllerClient:
             magic, version, ftype, fseq, length = protocol.HEADER.unpack_from(self._buf)
             if magic != protocol.MAGIC or version != protocol.VERSION or length > self.max_frame:
                 self.close()
-                raise ControllerUnavailable("controller sent a broken frame")
+                raise ControllerUnavailable(f"controller sent a broken frame (magic {magic!r}, version {version}, {length} bytes); "
+                                            f"this plant speaks protocol version {protocol.VERSION}")
             self._fill(deadline, protocol.HEADER.size + length)
             payload = bytes(self._buf[protocol.HEADER.size : protocol.HEADER.size + length])
             del self._buf[: protocol.HEADER.size + length]

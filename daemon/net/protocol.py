@@ -1,4 +1,4 @@
-"""The wire protocol between the plant daemon and the controller process (version 1).
+"""The wire protocol between the plant daemon and the controller process (version 2).
 
 Everything is big-endian.  A connection carries frames; each frame is a 12-byte header and a payload:
 
@@ -15,8 +15,16 @@ A ciphertext is 4·W + 32 bytes: x0, x1, ε, π̂ each as W = ceil(ℓ/8) bytes,
 Frame types and payloads:
 
     0x01 HELLO         plant → controller
-         u16 W, u8 m (rows of Φ), u8 n (columns), 16 bytes key-set fingerprint (ASCII hex)
+         u16 W, u8 m (rows of Φ), u8 n (columns), 16 bytes key-set fingerprint (ASCII hex),
+         32 bytes Enc(Φ̄) digest (`phi_digest`), u16 g, then g bytes γΦ as an exact rational in
+         ASCII ("1000000000000000" or "p/q", Python's Fraction text)
     0x81 HELLO_OK      controller → plant, same payload as HELLO (the controller's values)
+         The controller answers HELLO_OK only when every field equals its own; otherwise ERROR 4
+         naming the first field that differs, and it closes the connection.  The plant checks
+         HELLO_OK the same way.  So a plant and a controller cannot run with different key sets,
+         Φ shapes, quantization gains γΦ or Enc(Φ̄) files: a γΦ mismatch would decode every ǔ
+         scaled by the ratio of the gains, with valid tags.
+         A frame of another protocol version is answered with ERROR 100 and the connection closed.
     0x02 EVAL          plant → controller
          u8 k, then k row indices (0-based) in the order the plant wants them (u row first),
          u8 c, then c column indices j (0-based) of the ξ components carried,
@@ -35,8 +43,19 @@ Frame types and payloads:
     0x8F ERROR         either way: u16 code, then a UTF-8 message.  The connection stays open
                        after codes below 100 (a bad request) and is closed after the others.
 
-Error codes: 1 malformed payload, 2 out-of-sequence, 3 unknown type, 4 wrong key set or shape,
-100 bad magic or version, 101 frame too large, 102 truncated frame.
+Error codes: 1 malformed payload, 2 out-of-sequence, 3 unknown type, 4 a HELLO field differs
+(key set, shape, γΦ or Enc(Φ̄)), 100 bad magic or version, 101 frame too large, 102 truncated frame.
+The frame cap applies to the payload length.
+
+Timeouts and queueing (the controller serves one plant at a time):
+  * a peer must complete HELLO within ``transport.hello_timeout_s`` of connecting, and then send
+    a complete frame at least every ``transport.idle_timeout_s``; a frame that has begun must be
+    complete within 0.5 s however its bytes trickle in.  Otherwise the peer is dropped.
+  * while one plant is served, up to 16 further connections wait in the listen backlog (their
+    connect succeeds; their HELLO is answered once the served plant leaves or is dropped); more
+    are refused by the kernel.
+  * TCP sockets use TCP_NODELAY and keepalive (idle 1 s, 3 probes 1 s apart) at both ends.
+  * a HELLO that is refused (error 4) closes the connection.
 """
 from __future__ import annotations
 
@@ -44,6 +63,7 @@ import socket
 import struct
 import time
 from dataclasses import dataclass
+from fractions import Fraction
 
 from gmpy2 import mpz
 
@@ -52,7 +72,7 @@ from khe_stage.daemon.khe.types import BOTTOM, Ciphertext
 _from_bytes = mpz.from_bytes
 
 MAGIC = b"KS"
-VERSION = 1
+VERSION = 2
 HEADER = struct.Struct(">2sBBII")
 
 HELLO, EVAL = 0x01, 0x02
@@ -109,8 +129,10 @@ def read_frame(sock: socket.socket, max_bytes: int, deadline: float | None = Non
     """(type, seq, payload) of the next frame; with ``deadline`` the whole frame must have
     arrived by then (socket.timeout otherwise), else subject to the socket's own timeout."""
     magic, version, ftype, seq, length = HEADER.unpack(_recv_exact(sock, HEADER.size, deadline))
-    if magic != MAGIC or version != VERSION:
-        raise ProtocolError(E_MAGIC, f"bad magic or version ({magic!r}, {version})")
+    if magic != MAGIC:
+        raise ProtocolError(E_MAGIC, f"bad magic {magic!r}: not a khe-stage peer")
+    if version != VERSION:
+        raise ProtocolError(E_MAGIC, f"protocol version {version} is not supported: this side speaks version {VERSION}")
     if length > max_bytes:
         raise ProtocolError(E_TOO_LARGE, f"frame of {length} bytes exceeds the cap of {max_bytes}")
     try:
@@ -146,22 +168,67 @@ def unpack_ct(buf, off: int, width: int) -> Ciphertext:
 
 
 # ---- HELLO ------------------------------------------------------------------------------------
+PHI_DIGEST_DOMAIN = b"khe-stage/v2/EncPhi\0"
+
+
+def phi_digest(enc_phi, width: int) -> bytes:
+    """SHA-256 over the canonical bytes of an Enc(Φ̄): the domain prefix, γΦ as text, m and n,
+    then every ciphertext (`pack_ct`, W-byte elements) row by row, column by column, θ = 1, 2."""
+    import hashlib
+
+    m, n = enc_phi.shape
+    h = hashlib.sha256(PHI_DIGEST_DOMAIN + str(enc_phi.gamma).encode("ascii") + b"\0" + struct.pack(">BB", m, n))
+    for row in enc_phi.cts:
+        for pair in row:
+            for c in pair:
+                h.update(pack_ct(c, width))
+    return h.digest()
+
+
 @dataclass(frozen=True)
 class Hello:
     width: int
     m: int
     n: int
     fingerprint: str
+    phi_digest: bytes
+    gamma_phi: Fraction
+
+    @classmethod
+    def of(cls, pk, enc_phi) -> "Hello":
+        """The HELLO of a side that holds ``pk`` and this Enc(Φ̄) (whose γ it has checked)."""
+        m, n = enc_phi.shape
+        return cls(pk.width, m, n, pk.fingerprint(), phi_digest(enc_phi, pk.width), Fraction(enc_phi.gamma))
 
     def pack(self) -> bytes:
-        return struct.pack(">HBB", self.width, self.m, self.n) + self.fingerprint.encode("ascii")[:16].ljust(16, b"\0")
+        g = str(self.gamma_phi).encode("ascii")
+        return (struct.pack(">HBB", self.width, self.m, self.n) + self.fingerprint.encode("ascii")[:16].ljust(16, b"\0")
+                + self.phi_digest + struct.pack(">H", len(g)) + g)
 
     @classmethod
     def unpack(cls, payload: bytes) -> "Hello":
-        if len(payload) != 20:
-            raise ProtocolError(E_MALFORMED, f"HELLO payload must be 20 bytes, got {len(payload)}")
+        if len(payload) < 54:
+            raise ProtocolError(E_MALFORMED, f"HELLO payload must be at least 54 bytes, got {len(payload)}")
         w, m, n = struct.unpack_from(">HBB", payload)
-        return cls(w, m, n, payload[4:20].rstrip(b"\0").decode("ascii", "replace"))
+        (g,) = struct.unpack_from(">H", payload, 52)
+        if len(payload) != 54 + g:
+            raise ProtocolError(E_MALFORMED, f"HELLO announces a {g}-byte γΦ in {len(payload) - 54} bytes")
+        try:
+            gamma = Fraction(payload[54:].decode("ascii"))
+        except (UnicodeDecodeError, ValueError, ZeroDivisionError):
+            raise ProtocolError(E_MALFORMED, "HELLO's γΦ is not an exact rational") from None
+        return cls(w, m, n, payload[4:20].rstrip(b"\0").decode("ascii", "replace"), bytes(payload[20:52]), gamma)
+
+    def mismatch(self, other: "Hello") -> str | None:
+        """The first field in which ``other`` differs, said for an operator (None if none)."""
+        for name, what in (("fingerprint", "key set (keys.public)"), ("width", "key length"), ("m", "Φ's rows (controller.kind)"),
+                           ("n", "Φ's columns (controller.kind)"), ("gamma_phi", "quantization gain γΦ (crypto.gamma_phi)"),
+                           ("phi_digest", "Enc(Φ̄) (keys.enc_phi)")):
+            a, b = getattr(self, name), getattr(other, name)
+            if a != b:
+                shown = (a.hex()[:16], b.hex()[:16]) if isinstance(a, bytes) else (a, b)
+                return f"{what} differs: {shown[0]} here, {shown[1]} at the peer"
+        return None
 
 
 # ---- EVAL --------------------------------------------------------------------------------------

@@ -147,7 +147,7 @@ class _Output:
 
 
 class PlantLoop:
-    def __init__(self, cfg: dict, driver, pk, skd, design, reference, xi_bounds, *, link=None, clock=None,
+    def __init__(self, cfg: dict, driver, pk, skd, design, reference, xi_bounds, *, hello=None, link=None, clock=None,
                  cyclelog=None, metrics=None, notifier=None, consistency=None, detection: Detection | None = None):
         c, d = cfg["controller"], cfg["daemon"]
         self.cfg = cfg
@@ -168,8 +168,10 @@ class PlantLoop:
         rt = d["realtime"]
         self.clock = clock or realtime.MonotonicClock()  # how it waits is decided in run()
         self.now = self.clock.now
-        self.link = link or ControllerClient(
-            cfg["transport"]["address"], protocol.Hello(pk.width, self.m, self.n, pk.fingerprint()), cfg["transport"]["max_frame_bytes"])
+        if link is None and hello is None:
+            raise ValueError("a socket link needs the HELLO to send (protocol.Hello.of)")
+        self.link = link or ControllerClient(cfg["transport"]["address"], hello, cfg["transport"]["max_frame_bytes"])
+        self._last_connect_error = None
         self.reply_deadline = d["reply_deadline_s"]
         self.state_deadline = d["state_deadline_s"]
         self.latch_policy = d["on_fault"] == "latch"
@@ -210,10 +212,17 @@ class PlantLoop:
         try:
             self.link.connect(now + budget_s)
             log.info("connected to controller at %s", self.link.address)
+            self._last_connect_error = None
             self._backoff = self.backoff0
             return True
         except ControllerUnavailable as exc:
-            log.debug("%s", exc)
+            # a refusal (a mismatched handshake) is said once, while it lasts; a controller that
+            # is simply not there yet only at debug level
+            if "refused" in str(exc) and str(exc) != self._last_connect_error:
+                log.error("%s", exc)
+            else:
+                log.debug("%s", exc)
+            self._last_connect_error = str(exc)
             self._next_connect = now + self._backoff
             self._backoff = min(2 * self._backoff, self.backoff_max)
             return False

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import logging
 
+from khe_stage.daemon.encrypted import encoder
+from khe_stage.daemon.net import protocol
 from khe_stage.daemon.ops import config
 from khe_stage.daemon.encrypted import matrix as encrypted_product
 from khe_stage.daemon.khe import keyfiles
@@ -27,15 +29,20 @@ def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, drive
     bounds = config.xi_bounds(cfg)
     used = encrypted_product.check_overflow(pk.q, design.Phi.tolist(), cfg["crypto"]["gamma_phi"], cfg["crypto"]["gamma_xi"], bounds)
     log.info("overflow check passed: the largest product uses %.3g of q", used)
+    # The controller's Enc(Φ̄): its digest and γ go into HELLO, so that a plant never runs against a
+    # controller serving another encoding (protocol.Hello); and the consistency check pins it.
+    try:
+        enc_phi = encrypted_product.EncryptedMatrix.load(keys["enc_phi"], pk)
+    except ValueError as exc:
+        raise UserError(f"{exc} (keys.enc_phi: the plant binds the controller's Enc(Φ̄) in its handshake)") from None
+    gamma_phi = encoder.as_gain(cfg["crypto"]["gamma_phi"])
+    if enc_phi.gamma != gamma_phi:
+        raise UserError(f"{keys['enc_phi']}: Enc(Φ̄) was made with γΦ = {enc_phi.gamma}, but crypto.gamma_phi is {gamma_phi}")
     consistency = None
     if cfg["daemon"]["consistency_check"]:
         from khe_stage.daemon.encrypted.consistency import ConsistencyCheck
 
-        try:
-            enc_phi = encrypted_product.EncryptedMatrix.load(keys["enc_phi"], pk)
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
-        consistency = ConsistencyCheck(pk, skd, enc_phi, design.Phi.tolist())
+        consistency = ConsistencyCheck(pk, skd, enc_phi, design.Phi.tolist(), gamma_phi)
     if driver is None:
         from khe_stage import drivers
 
@@ -43,5 +50,6 @@ def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, drive
     cyclelog = CycleLog(log_path) if log_path else None
     loop = PlantLoop(cfg, driver, pk, skd, design, Reference.from_config(cfg["reference"]), bounds,
                      cyclelog=cyclelog, metrics=metrics, notifier=notifier, consistency=consistency, link=link, clock=clock,
+                     hello=protocol.Hello.of(pk, enc_phi),
                      detection=detection)
     return loop, cyclelog
