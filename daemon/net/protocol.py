@@ -56,6 +56,36 @@ Timeouts and queueing (the controller serves one plant at a time):
     are refused by the kernel.
   * TCP sockets use TCP_NODELAY and keepalive (idle 1 s, 3 probes 1 s apart) at both ends.
   * a HELLO that is refused (error 4) closes the connection.
+
+Example exchange, under the test key set of tests/vectors/khe_v1.json (W = 15; the digest here is
+the bytes 00…1f, γΦ = 10^15; the EVAL carries Enc(ȳ¹), Enc(ȳ²) of that file's first two Enc
+vectors for column 7 (j = 6), rows u first; the part carries row 5 with that file's first two Eval
+vectors as its pair).  tests/test_vectors.py checks these bytes against the packers and parsers:
+
+    HELLO (82 bytes):
+        4b5302010000000000000046000f060735643663346166636565363464313632
+        000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f
+        001031303030303030303030303030303030
+    HELLO_OK (82 bytes):
+        4b5302810000000000000046000f060735643663346166636565363464313632
+        000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f
+        001031303030303030303030303030303030
+    EVAL (205 bytes):
+        4b53020200000009000000c1060500010203040106d30e7214c4a2c18c7df676
+        9dfdbdd85e624f1f53eb6059a07310cda0ffdeddcad527baf0d1529eb79c66b8
+        048a922bf952006cd9a32ae0c6f1399dd1c603f94a4d4a87d1d0db32cf2eab80
+        2126a69068e98dcfc9285e0a9802c8a06eeaf25061b1f41b28c2804f1221a0d8
+        12d5d9f1413b2a358321bf0d0965c4dfd99ded3a72908ffe4581d9e464f1e0df
+        b33e1266a4dd6a6bdee0984958c597f9675e72b74f2e07dae619c8433aee2eec
+        1524d7af938e1b9b0e60dbb943
+    EVAL_PART (204 bytes):
+        4b53028200000009000000c0000000000105000475606bb5ac6a3ff5c844b8c0
+        19e6d390b5171034deb81b452e7720f27070b3e2f83a9bf95de8b9a02cb50f7d
+        b18d8cbfe7420a65ce6038de74ecc81a4256eae9de282054e3a360484db9a595
+        3f5d05db632d24cedb62a874d8492a0080fb0de6163c23a3f0b5ca5ae11583e8
+        55ecf9538e4d5cbdedd3a862f1ed641f3cec020803f24c64fc66d50af804f31b
+        9c7cb985b26905138f48243799dea506c48d75437ab2584445b031995c19da96
+        02ec7eec219d983a46e741c8
 """
 from __future__ import annotations
 

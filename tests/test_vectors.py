@@ -1,0 +1,90 @@
+"""Frozen test vectors (tests/vectors/khe_v1.json): the exact bytes of Enc, Γ's and f's inputs,
+Eval and Dec under a fixed key set and fixed ω, against both the oracle and the optimised path.
+
+A change of encoding (element width, hash domains or input order, the encoder, Eval's formulas)
+fails here even when both paths change together.  Regenerate only for a deliberate, versioned
+change: tests/vectors/make_khe_vectors.py.
+"""
+import hashlib
+import json
+from fractions import Fraction
+from pathlib import Path
+
+import pytest
+
+from khe_stage.daemon.encrypted import encoder
+from khe_stage.daemon.khe import textbook
+from khe_stage.daemon.khe.fast import FastKHE
+from khe_stage.daemon.khe.types import Ciphertext, DecryptionKey, PublicKey, f_hash, gamma_hash
+
+V = json.loads((Path(__file__).parent / "vectors" / "khe_v1.json").read_text())
+K = V["keys"]
+PK = PublicKey(*(int(K[n], 16) for n in ("p", "g0", "g1", "s", "s_hat", "s_tilde0", "s_tilde1")))
+SKD = DecryptionKey(**{n: int(v, 16) for n, v in K["skd"].items()})
+SKH = SKD.homomorphic_key
+W = PK.width
+
+
+def ct(d) -> Ciphertext:
+    return Ciphertext(*(int(d[n], 16) for n in ("x0", "x1", "eps", "pi_hat")), bytes.fromhex(d["eta"]))
+
+
+def test_the_key_set_is_the_frozen_one():
+    assert PK.fingerprint() == K["fingerprint"] and PK.bits == 120 and W == 15
+    assert pow(PK.g0, SKD.alpha, PK.p) == PK.g1
+
+
+@pytest.mark.parametrize("case", V["enc"], ids=lambda c: f"{c['x']}-θ{c['theta']}")
+def test_encoding_enc_and_hash_inputs(case):
+    m = int(case["m"], 16)
+    assert encoder.ecd(case["x"], Fraction(V["gamma_xi"]), PK.p)[case["theta"] - 1] == m
+    want = ct(case["enc"])
+    omega = int(case["omega"], 16)
+    assert textbook.enc(PK, m, omega) == want
+    fast = FastKHE(PK, skd=SKD)
+    assert tuple(fast.enc(m, fast.randomizer_from_omega(omega))) == tuple(want)
+    # Γ and f: SHA-256 over the domain prefix and fixed-width big-endian elements x0‖x1‖ε‖π̂ (Γ, then mod q), z (f)
+    gamma_input = bytes.fromhex(case["gamma_input"])
+    assert int.from_bytes(hashlib.sha256(gamma_input).digest(), "big") % PK.q == int(case["delta"], 16)
+    assert gamma_hash(PK, want.x0, want.x1, want.eps, want.pi_hat) == int(case["delta"], 16)
+    f_input = bytes.fromhex(case["f_input"])
+    assert hashlib.sha256(f_input).digest() == want.eta == f_hash(PK, int.from_bytes(f_input[-W:], "big"))
+    assert textbook.dec(PK, SKD, want) == m and fast.dec_many([want]) == [m]
+
+
+@pytest.mark.parametrize("case", V["eval"], ids=lambda c: f"{c['left']}x{c['right']}")
+def test_eval_and_dec(case):
+    c1, c2 = (ct(V["enc"][i]["enc"]) for i in (case["left"], case["right"]))
+    omega = int(case["omega"], 16)
+    want = ct(case["eval"])
+    assert textbook.eval_(PK, SKH, c1, c2, omega) == want
+    fast = FastKHE(PK, skh=SKH)
+    got = fast.eval_prepared(fast.prepare(fast.verify(c1), fast.randomizer_from_omega(omega)), fast.verify(c2))
+    assert tuple(got) == tuple(want)
+    m = int(case["dec"], 16)
+    assert m == int(V["enc"][case["left"]]["m"], 16) * int(V["enc"][case["right"]]["m"], 16) % PK.p
+    assert textbook.dec(PK, SKD, want) == m and FastKHE(PK, skd=SKD).dec_many([want]) == [m]
+
+
+def test_the_protocol_docstrings_example_exchange():
+    import re
+
+    from khe_stage.daemon.net import protocol
+
+    doc = protocol.__doc__
+    frames = {}
+    for name, body in re.findall(r"    (HELLO|HELLO_OK|EVAL|EVAL_PART) \(\d+ bytes\):\n((?:        [0-9a-f]+\n?)+)", doc):
+        frames[name] = bytes.fromhex("".join(body.split()))
+    assert set(frames) == {"HELLO", "HELLO_OK", "EVAL", "EVAL_PART"}
+    hello = protocol.Hello(W, 6, 7, K["fingerprint"], bytes(range(32)), Fraction(10) ** 15)
+    assert frames["HELLO"] == protocol.frame(protocol.HELLO, 0, hello.pack())
+    assert protocol.Hello.unpack(frames["HELLO_OK"][12:]) == hello
+    pair = (ct(V["enc"][0]["enc"]), ct(V["enc"][1]["enc"]))
+    assert frames["EVAL"] == protocol.frame(protocol.EVAL, 9, protocol.pack_eval([5, 0, 1, 2, 3, 4], [6], [pair], W))
+    rows, cols, enc_xi = protocol.unpack_eval(frames["EVAL"][12:], 6, 7, W)
+    assert rows == [5, 0, 1, 2, 3, 4] and cols == [6] and [tuple(c) for c in enc_xi[0]] == [tuple(c) for c in pair]
+    part = protocol.unpack_part(frames["EVAL_PART"][12:], 1, W)
+    assert part.part == 0 and not part.last and part.eval_bottoms == []
+    assert [tuple(c) for c in part.rows[5][0]] == [tuple(ct(V["eval"][i]["eval"])) for i in (0, 1)]
+    magic, version, ftype, seq, length = protocol.HEADER.unpack(frames["EVAL_PART"][:12])
+    assert (magic, version, ftype, seq, length) == (b"KS", 2, 0x82, 9, len(frames["EVAL_PART"]) - 12)
