@@ -326,11 +326,14 @@ def fake_controller(address_, engine, pk, behaviours, current, log_path):
                 while True:
                     ftype, seq, payload = protocol.read_frame(conn, 1 << 20)
                     if ftype == protocol.HELLO:
+                        first_cycle = protocol.Hello.unpack(payload).first_cycle
                         conn.sendall(protocol.frame(protocol.HELLO_OK, seq, payload))
                         continue
-                    log.write(f"{seq} {current.value!r}\n")
+                    k = protocol.cycle_of_seq(seq, first_cycle)
+                    if k is not None:  # "2k+1" numbers the requests across connections: 2k pre, 2k+1 y column
+                        log.write(f"{2 * k + seq % 2} {current.value!r}\n")
                     rows, cols, enc_xi = protocol.unpack_eval(payload, engine.m, engine.n, w)
-                    kind = behaviours.get((seq - SEQ_BASE) // 2) if seq >= SEQ_BASE and seq % 2 == 1 else None
+                    kind = behaviours.get(k) if k is not None and seq % 2 == 1 else None
                     for part, last, bottoms, out, forced in engine.answer(rows, cols, enc_xi):
                         data = protocol.frame(protocol.EVAL_PART, seq, protocol.pack_part(part, last, bottoms, out, w, forced))
                         if kind is None or part == 0:
@@ -401,7 +404,7 @@ def test_scripted_faults_after_the_u_row_on_a_real_socket(tmp_path, keyset):
         assert rec.zero_write_at >= rec.fault.known_at - 1e-9
         # the ordering invariant: the current was 0 A before the plant sent its next request
         # (after "close", the next request goes to a new connection, a few cycles later)
-        nxt = min(seq for seq in at_request if seq > y_seq(k))
+        nxt = min(n for n in at_request if n > 2 * k + 1)
         assert at_request[nxt] == 0.0
     assert seen >= 3, _debug(recs, expected)
     # it recovered each time (a busy machine may still make a cycle late now and then)
@@ -412,3 +415,21 @@ def test_scripted_faults_after_the_u_row_on_a_real_socket(tmp_path, keyset):
 
 def _debug(recs, ks):
     return {k: (str(recs[k].fault) if k in recs else "missing", recs[k].first_write_a if k in recs else None) for k in ks}
+
+
+def test_sequence_numbers_roll_over_to_a_new_connection(tmp_path, keyset, monkeypatch):
+    """At the u32 limit the plant opens a new connection numbered from the next cycle; here the
+    limit is lowered so that it happens twice in 100 cycles."""
+    from khe_stage.daemon.net import protocol as proto
+
+    monkeypatch.setattr(proto, "SEQ_LIMIT", proto.SEQ_BASE + 2 * 40 + 1)
+    seen = []
+    loop, _, _, _ = virtual_loop(tmp_path, keyset, log=False, reference=STEP,
+                                 request_script=lambda seq, payload: seen.append((loop_ref[0].link.first_cycle, seq)) or payload)
+    loop_ref = [loop]
+    sink = loop.cyclelog = Records()
+    run_virtual(loop, None, 1.0)
+    assert loop.link.connects == 3 and all(seq <= proto.SEQ_LIMIT for _, seq in seen)
+    cycles = [proto.cycle_of_seq(seq, k0) for k0, seq in seen if seq >= proto.SEQ_BASE]
+    assert cycles == sorted(cycles) and set(cycles) == set(range(101))  # every cycle's requests, numbered right
+    assert not any(r.faults for r in sink.recs)  # in virtual time the new connection costs nothing

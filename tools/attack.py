@@ -14,7 +14,7 @@ lines:
          the plant-side consistency check can)
     {"cmd": "clear"}
 
-Timing follows the plant's requests: cycle k's two requests carry seq 8 + 2k and 9 + 2k, so the
+Timing follows the plant's requests: the controller maps each request's seq to the plant's cycle k (`protocol.cycle_of_seq` with the HELLO's first_cycle), so the
 window [t0, t1) covers exactly the cycles with t0 ≤ k·T_s < t1, whatever the wall clock does.
 """
 from __future__ import annotations
@@ -30,7 +30,6 @@ from khe_stage.daemon.ops import config
 from khe_stage.daemon.encrypted import encoder
 from khe_stage.daemon.khe import textbook as khe_textbook
 from khe_stage.daemon.errors import UserError
-from khe_stage.daemon.plant.loop import cycle_of_seq
 
 log = logging.getLogger("khe_stage.attack")
 
@@ -46,15 +45,15 @@ class ParameterAttack:
         self.original = None
         self.cycles_attacked = 0
 
-    def active(self, seq: int) -> bool:
-        k = cycle_of_seq(seq)
+    def active(self, k: int | None) -> bool:
         return k is not None and self.t0_s <= k * self.Ts + 1e-9 < self.t1_s
 
-    def apply(self, engine, seq: int) -> None:
+    def apply(self, engine, k: int | None) -> None:
+        """Before the controller answers a request of cycle ``k`` (None: a warm-up)."""
         slot = engine.phi[self.i][self.j]
         if not isinstance(slot, list):
             engine.phi[self.i][self.j] = slot = list(slot)
-        if self.active(seq):
+        if self.active(k):
             if self.original is None:
                 self.original = slot[self.t]
                 if self.replacement is not None:
@@ -62,12 +61,12 @@ class ParameterAttack:
                 else:
                     c = self.original
                     slot[self.t] = c._replace(eps=c.eps * self.lam % engine.khe.pk.p)
-                log.warning("attack: Enc(Φ̄_%d%d^%d) falsified from cycle %d", self.i + 1, self.j + 1, self.t + 1, cycle_of_seq(seq))
+                log.warning("attack: Enc(Φ̄_%d%d^%d) falsified from cycle %d", self.i + 1, self.j + 1, self.t + 1, k)
             self.cycles_attacked += 1
         elif self.original is not None:
             slot[self.t] = self.original
             self.original = None
-            log.warning("attack: Enc(Φ̄_%d%d^%d) restored at cycle %d", self.i + 1, self.j + 1, self.t + 1, cycle_of_seq(seq))
+            log.warning("attack: Enc(Φ̄_%d%d^%d) restored at cycle %d", self.i + 1, self.j + 1, self.t + 1, k)
 
 
 class AttackInterface:

@@ -2,7 +2,8 @@
 
 The plant connects to the proxy's listen address; the proxy connects to the controller and
 forwards every frame, applying rules to the frames of chosen cycles (cycle k's two requests have
-seq 8 + 2k, the pre-evaluation, and 9 + 2k, the y column: `plant.loop.cycle_of_seq`).
+seq 8 + 2(k − k0), the pre-evaluation, and 9 + 2(k − k0), the y column, k0 the first_cycle of
+the connection's HELLO: `protocol.cycle_of_seq`).
 Components and columns are 1-based, as in Φ.
 
     on the plant's requests
@@ -38,7 +39,6 @@ import time
 from khe_stage.daemon.errors import UserError
 from khe_stage.daemon.khe.types import BOTTOM
 from khe_stage.daemon.net import address, protocol
-from khe_stage.daemon.plant.loop import cycle_of_seq
 
 log = logging.getLogger("khe_stage.mitm")
 
@@ -81,10 +81,11 @@ class Mitm:
         self.applied: list = []  # (cycle, rule kind) actually applied, for tests and reports
         self._stop = threading.Event()
         self._srv = None
+        self.first_cycle = 0  # of the plant's current connection (from its HELLO)
 
     # ---- rules ----------------------------------------------------------------------------------
     def _active(self, seq: int, kinds):
-        k = cycle_of_seq(seq)
+        k = protocol.cycle_of_seq(seq, self.first_cycle)
         if k is None:
             return []
         t = k * self.Ts
@@ -95,7 +96,7 @@ class Mitm:
         rules = self._active(seq, REQUEST_RULES) if ftype == protocol.EVAL else []
         if not rules:
             return head + payload
-        k = cycle_of_seq(seq)
+        k = protocol.cycle_of_seq(seq, self.first_cycle)
         rows, cols, enc_xi = protocol.unpack_eval(payload, self.m, self.n, self.pk.width)
         enc_xi = [list(p) for p in enc_xi]
         for r in rules:
@@ -130,7 +131,7 @@ class Mitm:
     def _reply(self, head: bytes, payload: bytes, cols_of: dict, arrived: float):
         """(due time, frames to send the plant instead of this one); frames may be empty."""
         _, _, ftype, seq, _ = protocol.HEADER.unpack(head)
-        k = cycle_of_seq(seq)
+        k = protocol.cycle_of_seq(seq, self.first_cycle)
         frame = head + payload
         due = arrived
         if k is not None:
@@ -217,6 +218,11 @@ class Mitm:
             while True:
                 head, payload = _read(src)
                 _, _, ftype, seq, _ = protocol.HEADER.unpack(head)
+                if ftype == protocol.HELLO:
+                    try:
+                        self.first_cycle = protocol.Hello.unpack(payload).first_cycle
+                    except protocol.ProtocolError:
+                        pass
                 if ftype == protocol.EVAL and len(payload) > 1:
                     k = payload[0]
                     c = payload[1 + k] if len(payload) > 1 + k else 0

@@ -174,7 +174,7 @@ class ControllerServer:
                     if seq <= last_seq:
                         raise protocol.ProtocolError(protocol.E_SEQUENCE, f"seq {seq} not after {last_seq}")
                     last_seq = seq
-                    self._eval(conn, seq, payload)
+                    self._eval(conn, seq, payload, protocol.cycle_of_seq(seq, hello.first_cycle))
                 else:
                     raise protocol.ProtocolError(protocol.E_TYPE, f"unknown frame type 0x{ftype:02x}")
             except protocol.ProtocolError as exc:
@@ -192,12 +192,12 @@ class ControllerServer:
         conn.sendall(protocol.frame(protocol.HELLO_OK, seq, self.hello.pack()))
         return h
 
-    def _eval(self, conn, seq: int, payload: bytes) -> None:
+    def _eval(self, conn, seq: int, payload: bytes, cycle: int | None) -> None:
         t0 = time.perf_counter()
         rows, cols, enc_xi = protocol.unpack_eval(payload, self.engine.m, self.engine.n, self.pk.width)
         self.requests += 1
         if self.attack is not None:
-            self.attack.apply(self.engine, seq)
+            self.attack.apply(self.engine, cycle)
         w = self.pk.width
         bottoms = []
         # One part per row, in the plant's order: the plant decrypts row i while row i+1 is

@@ -6,6 +6,7 @@ request (a late answer to a cycle that already timed out) are recognised by thei
 """
 from __future__ import annotations
 
+import dataclasses
 import select
 import socket
 import time
@@ -46,15 +47,16 @@ class ControllerClient:
                 self.sock = None
                 self._buf.clear()
 
-    def connect(self, deadline: float) -> None:
-        """Connect and exchange HELLO before ``deadline`` (monotonic seconds), or raise."""
+    def connect(self, deadline: float, first_cycle: int = 0) -> None:
+        """Connect and exchange HELLO before ``deadline`` (monotonic seconds), or raise; the
+        connection's requests are numbered from cycle ``first_cycle``."""
         self.close()
         s = None
         try:
             s = net_address.connect(self.address, max(1e-4, deadline - time.monotonic()))
             s.setblocking(False)
             self.sock = s
-            self._send(protocol.frame(protocol.HELLO, 0, self.hello.pack()))
+            self._send(protocol.frame(protocol.HELLO, 0, dataclasses.replace(self.hello, first_cycle=first_cycle).pack()))
             ftype, _, payload = self._read(deadline, 0)
             if ftype != protocol.HELLO_OK:
                 raise ControllerRefused(f"HELLO refused: {payload!r}")

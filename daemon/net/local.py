@@ -27,11 +27,15 @@ class LocalLink:
         self.request_script = request_script  # (seq, payload) -> payload: rewrites a request
         self.address = address
         self.connected = False
+        self.first_cycle = 0
+        self.connects = 0
         self._parts: list = []
         self._seq = None
 
-    def connect(self, deadline: float) -> None:
+    def connect(self, deadline: float, first_cycle: int = 0) -> None:
         self.connected = True
+        self.first_cycle = first_cycle
+        self.connects += 1
 
     def close(self) -> None:
         self.connected = False

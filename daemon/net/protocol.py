@@ -16,8 +16,9 @@ Frame types and payloads:
 
     0x01 HELLO         plant → controller
          u16 W, u8 m (rows of Φ), u8 n (columns), 16 bytes key-set fingerprint (ASCII hex),
-         32 bytes Enc(Φ̄) digest (`phi_digest`), u16 g, then g bytes γΦ as an exact rational in
-         ASCII ("1000000000000000" or "p/q", Python's Fraction text)
+         32 bytes Enc(Φ̄) digest (`phi_digest`), u64 first_cycle (the plant's cycle index k0 at
+         which this connection's numbering starts; see "Sequence numbers"), u16 g, then g bytes
+         γΦ as an exact rational in ASCII ("1000000000000000" or "p/q", Python's Fraction text)
     0x81 HELLO_OK      controller → plant, same payload as HELLO (the controller's values)
          The controller answers HELLO_OK only when every field equals its own; otherwise ERROR 4
          naming the first field that differs, and it closes the connection.  The plant checks
@@ -43,6 +44,16 @@ Frame types and payloads:
     0x8F ERROR         either way: u16 code, then a UTF-8 message.  The connection stays open
                        after codes below 100 (a bad request) and is closed after the others.
 
+Sequence numbers.  HELLO carries seq 0 (its reply echoes it).  Within a connection, cycle k's
+requests carry seq 8 + 2(k − k0), its pre-evaluation, and 9 + 2(k − k0), its y column, where k0 is
+HELLO's first_cycle; seq 1…7 are warm-up requests before the schedule starts.  Each EVAL's seq
+must be larger than the previous one on the connection (a refused EVAL uses its seq up).  Before
+a seq would exceed 2³² − 1 (after 2³¹ cycles, about 248 days at 100 Hz) the plant closes the
+connection and opens a new one whose HELLO names the next cycle as first_cycle: numbering starts
+again at 8, and an observer maps seq to cycles with `cycle_of_seq(seq, first_cycle)`.  EVALs are not
+pipelined: the plant sends the next request only after the last part of the previous one (or its
+deadline).
+
 Error codes: 1 malformed payload, 2 out-of-sequence, 3 unknown type, 4 a HELLO field differs
 (key set, shape, γΦ or Enc(Φ̄)), 100 bad magic or version, 101 frame too large, 102 truncated frame.
 The frame cap applies to the payload length.
@@ -58,18 +69,18 @@ Timeouts and queueing (the controller serves one plant at a time):
   * a HELLO that is refused (error 4) closes the connection.
 
 Example exchange, under the test key set of tests/vectors/khe_v1.json (W = 15; the digest here is
-the bytes 00…1f, γΦ = 10^15; the EVAL carries Enc(ȳ¹), Enc(ȳ²) of that file's first two Enc
+the bytes 00…1f, first_cycle 0, γΦ = 10^15; the EVAL (seq 9: cycle 0's y column) carries Enc(ȳ¹), Enc(ȳ²) of that file's first two Enc
 vectors for column 7 (j = 6), rows u first; the part carries row 5 with that file's first two Eval
 vectors as its pair).  tests/test_vectors.py checks these bytes against the packers and parsers:
 
-    HELLO (82 bytes):
-        4b5302010000000000000046000f060735643663346166636565363464313632
+    HELLO (90 bytes):
+        4b530201000000000000004e000f060735643663346166636565363464313632
         000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f
-        001031303030303030303030303030303030
-    HELLO_OK (82 bytes):
-        4b5302810000000000000046000f060735643663346166636565363464313632
+        0000000000000000001031303030303030303030303030303030
+    HELLO_OK (90 bytes):
+        4b530281000000000000004e000f060735643663346166636565363464313632
         000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f
-        001031303030303030303030303030303030
+        0000000000000000001031303030303030303030303030303030
     EVAL (205 bytes):
         4b53020200000009000000c1060500010203040106d30e7214c4a2c18c7df676
         9dfdbdd85e624f1f53eb6059a07310cda0ffdeddcad527baf0d1529eb79c66b8
@@ -112,6 +123,19 @@ E_MALFORMED, E_SEQUENCE, E_TYPE, E_KEYSET = 1, 2, 3, 4
 E_MAGIC, E_TOO_LARGE, E_TRUNCATED = 100, 101, 102
 
 ST_OK, ST_BOTTOM, ST_BOTTOM_COMPUTED = 0, 1, 2
+
+SEQ_BASE = 8  # cycle k0's pre-evaluation; 1 … SEQ_BASE − 1 are warm-up requests
+SEQ_LIMIT = 0xFFFFFFFF  # the largest seq a u32 holds
+
+
+def seq_of(k: int, y_column: bool, first_cycle: int = 0) -> int:
+    """The seq of cycle k's pre-evaluation (``y_column`` False) or y-column request."""
+    return SEQ_BASE + 2 * (k - first_cycle) + (1 if y_column else 0)
+
+
+def cycle_of_seq(seq: int, first_cycle: int = 0) -> int | None:
+    """The cycle a request belongs to (None for a warm-up), given its connection's first_cycle."""
+    return None if seq < SEQ_BASE else first_cycle + (seq - SEQ_BASE) // 2
 
 
 class ProtocolError(Exception):
@@ -223,6 +247,7 @@ class Hello:
     fingerprint: str
     phi_digest: bytes
     gamma_phi: Fraction
+    first_cycle: int = 0  # not compared by `mismatch`: it numbers the connection's requests
 
     @classmethod
     def of(cls, pk, enc_phi) -> "Hello":
@@ -233,21 +258,21 @@ class Hello:
     def pack(self) -> bytes:
         g = str(self.gamma_phi).encode("ascii")
         return (struct.pack(">HBB", self.width, self.m, self.n) + self.fingerprint.encode("ascii")[:16].ljust(16, b"\0")
-                + self.phi_digest + struct.pack(">H", len(g)) + g)
+                + self.phi_digest + struct.pack(">QH", self.first_cycle, len(g)) + g)
 
     @classmethod
     def unpack(cls, payload: bytes) -> "Hello":
-        if len(payload) < 54:
-            raise ProtocolError(E_MALFORMED, f"HELLO payload must be at least 54 bytes, got {len(payload)}")
+        if len(payload) < 62:
+            raise ProtocolError(E_MALFORMED, f"HELLO payload must be at least 62 bytes, got {len(payload)}")
         w, m, n = struct.unpack_from(">HBB", payload)
-        (g,) = struct.unpack_from(">H", payload, 52)
-        if len(payload) != 54 + g:
-            raise ProtocolError(E_MALFORMED, f"HELLO announces a {g}-byte γΦ in {len(payload) - 54} bytes")
+        first_cycle, g = struct.unpack_from(">QH", payload, 52)
+        if len(payload) != 62 + g:
+            raise ProtocolError(E_MALFORMED, f"HELLO announces a {g}-byte γΦ in {len(payload) - 62} bytes")
         try:
-            gamma = Fraction(payload[54:].decode("ascii"))
+            gamma = Fraction(payload[62:].decode("ascii"))
         except (UnicodeDecodeError, ValueError, ZeroDivisionError):
             raise ProtocolError(E_MALFORMED, "HELLO's γΦ is not an exact rational") from None
-        return cls(w, m, n, payload[4:20].rstrip(b"\0").decode("ascii", "replace"), bytes(payload[20:52]), gamma)
+        return cls(w, m, n, payload[4:20].rstrip(b"\0").decode("ascii", "replace"), bytes(payload[20:52]), gamma, first_cycle)
 
     def mismatch(self, other: "Hello") -> str | None:
         """The first field in which ``other`` differs, said for an operator (None if none)."""

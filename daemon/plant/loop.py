@@ -56,17 +56,14 @@ from khe_stage.daemon.plant.stats import RunStats
 
 log = logging.getLogger("khe_stage.daemon")
 
-# Request sequence numbers: cycle k sends its pre-evaluation as SEQ_BASE + 2k and its y column as
-# SEQ_BASE + 2k + 1; the numbers below SEQ_BASE are warm-up exchanges before the clock starts.
-SEQ_BASE = 8
+# Request sequence numbers (protocol docstring): cycle k sends its pre-evaluation as
+# SEQ_BASE + 2(k − k0) and its y column as SEQ_BASE + 2(k − k0) + 1, k0 the connection's
+# first_cycle; the numbers below SEQ_BASE are warm-up exchanges before the clock starts.
+SEQ_BASE = protocol.SEQ_BASE
 WARMUP_EXCHANGES = SEQ_BASE - 1
+cycle_of_seq = protocol.cycle_of_seq
 # The pre-evaluation for cycle k+1 must be complete by this fraction of cycle k's period.
 PRE_DEADLINE_FRACTION = 0.95
-
-
-def cycle_of_seq(seq: int) -> int | None:
-    """The cycle a request belongs to (None for a warm-up)."""
-    return None if seq < SEQ_BASE else (seq - SEQ_BASE) // 2
 
 
 class Detection:
@@ -190,6 +187,7 @@ class PlantLoop:
         self._backoff = self.backoff0
         self._next_connect = 0.0
         self._stop = False
+        self.first_cycle = 0  # k0 of the current connection
         self.pre: Exchange | None = None
 
     # ---- control from outside -----------------------------------------------------------------
@@ -204,13 +202,16 @@ class PlantLoop:
         self._reinit_pending = True
 
     # ---- connection ---------------------------------------------------------------------------
-    def _ensure_connected(self, now: float, budget_s: float) -> bool:
+    def _ensure_connected(self, now: float, budget_s: float, first_cycle: int = 0) -> bool:
+        """Connected, or (re)connect now unless backing off; the new connection's requests are
+        numbered from ``first_cycle`` (protocol: sequence numbers)."""
         if self.link.connected:
             return True
         if now < self._next_connect:
             return False
         try:
-            self.link.connect(now + budget_s)
+            self.link.connect(now + budget_s, first_cycle=first_cycle)
+            self.first_cycle = first_cycle
             log.info("connected to controller at %s", self.link.address)
             self._last_connect_error = None
             self._backoff = self.backoff0
@@ -368,7 +369,7 @@ class PlantLoop:
                 self._actuate(rec, out, pre, ex)
 
         yc = self.design.y_column
-        main = self._exchange(SEQ_BASE + 2 * rec.k + 1, [yc], [xi[yc]], t_sched + self.reply_deadline,
+        main = self._exchange(protocol.seq_of(rec.k, True, self.first_cycle), [yc], [xi[yc]], t_sched + self.reply_deadline,
                               t_sched + self.state_deadline, phase_of, on_part=on_part)
         if main.fault is not None:
             out.fail(main.fault)
@@ -429,14 +430,18 @@ class PlantLoop:
         """Evaluate the columns known before cycle k samples: x̌(t) and r(t)."""
         cols = self.design.known_columns
         now = self.now()
-        if not self._ensure_connected(now, max(1e-3, t_sched + 0.5 * self.Ts - now)):
+        if self.link.connected and seq is None and protocol.seq_of(k, True, self.first_cycle) > protocol.SEQ_LIMIT:
+            log.info("sequence numbers used up: a new connection numbered from cycle %d", k)
+            self.link.close()
+            self._next_connect = 0.0
+        if not self._ensure_connected(now, max(1e-3, t_sched + 0.5 * self.Ts - now), first_cycle=k):
             ex = Exchange(cols, k)
             ex.fault = Fault(FaultKind.LOST, Phase.PRE, detail="not connected", known_at=now)
             return ex
         values = list(self.x_check) + [self.reference(k * self.Ts)]
         deadline = t_sched + PRE_DEADLINE_FRACTION * self.Ts
         # The next period's Enc randomizers are prepared while the controller evaluates.
-        ex = self._exchange(SEQ_BASE + 2 * k if seq is None else seq, cols, values, deadline, deadline,
+        ex = self._exchange(protocol.seq_of(k, False, self.first_cycle) if seq is None else seq, cols, values, deadline, deadline,
                             lambda ex: Phase.PRE, after_send=self.crypto.refill)
         ex.k = k
         if ex.fault is None:
