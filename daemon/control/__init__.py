@@ -1,0 +1,1 @@
+"""Control design and analysis: Φ from parameters, closed-loop analysis, references, virtual time."""

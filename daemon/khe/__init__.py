@@ -1,0 +1,1 @@
+"""The keyed-homomorphic encryption scheme: the textbook oracle, the optimised path, key files."""

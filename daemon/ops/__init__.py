@@ -1,0 +1,1 @@
+"""Operations: the config schema, realtime settings, systemd notify, Prometheus metrics, the cycle log."""
