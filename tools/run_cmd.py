@@ -159,6 +159,9 @@ class MitmProcess(ServiceProcess):
 def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None = None, mitm_rules: str | None = None) -> dict:
     """One run: controller process (and, with ``mitm_rules``, a proxy process in front of it),
     the plant loop in this process; returns the summary, also written to DIR/summary.json."""
+    if cfg["transport"]["tls"] is not None:
+        raise UserError(f"{cfg.get('_source', 'config')}: transport.tls: `khe-stage run` starts its own controller beside it; "
+                        "TLS is for the two services, each with its own certificate (README, 'The controller link')")
     out.mkdir(parents=True, exist_ok=True)
     ensure_keys(cfg)
     encrypt_phi(cfg)

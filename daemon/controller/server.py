@@ -17,11 +17,12 @@ import os
 import select
 import signal
 import socket
+import ssl
 import time
 from pathlib import Path
 
 from khe_stage.daemon.khe import keyfiles
-from khe_stage.daemon.net import address, protocol
+from khe_stage.daemon.net import address, protocol, tls
 from khe_stage.daemon.encrypted import encoder
 from khe_stage.daemon.encrypted.engines import ControllerEngine
 from khe_stage.daemon.encrypted.matrix import EncryptedMatrix
@@ -61,6 +62,8 @@ class ControllerServer:
         self.hello = protocol.Hello.of(self.pk, enc_phi)  # of the file as served (an attack changes the engine's copy only)
         self.engine = ControllerEngine(self.pk, skh, enc_phi)
         self.max_frame = cfg["transport"]["max_frame_bytes"]
+        self.tls = tls.TlsSettings.from_config(cfg["transport"]["tls"])
+        self.tls_context = tls.server_context(self.tls) if self.tls is not None else None
         self.address = cfg["transport"]["address"]
         self.metrics = metrics
         self.notifier = notifier
@@ -102,6 +105,9 @@ class ControllerServer:
                     continue
                 conn, _ = srv.accept()
                 address.tune(conn)
+                conn = self._secure(conn)
+                if conn is None:
+                    continue
                 log.info("plant connected")
                 try:
                     self._serve(conn)
@@ -115,6 +121,20 @@ class ControllerServer:
             srv.close()
             address.unlink(self.address)
             log.info("controller stopped after %d requests (%d errors)", self.requests, self.errors)
+
+    def _secure(self, conn):
+        """The TLS handshake and the peer-name check, within the HELLO timeout (None: refused)."""
+        if self.tls_context is None:
+            return conn
+        try:
+            conn.settimeout(self.cfg["transport"]["hello_timeout_s"])
+            secured = self.tls_context.wrap_socket(conn, server_side=True)
+            tls.check_peer(secured, self.tls)
+            return secured
+        except (ssl.SSLError, OSError) as exc:
+            log.warning("dropping peer: TLS refused (%s)", exc)
+            conn.close()
+            return None
 
     def _send_error(self, conn, seq: int, code: int, msg: str) -> None:
         self.errors += 1
@@ -141,11 +161,11 @@ class ControllerServer:
                 log.warning("dropping peer: %s", "no HELLO within %g s" % t["hello_timeout_s"] if hello is None
                             else "no request for %g s" % t["idle_timeout_s"])
                 return
-            r, _, _ = select.select([conn], [], [], 0.0)
+            r = _readable_now(conn)
             # Idle time: prepare the next randomizers a few at a time, going back to the socket
             # between chunks so a request never waits behind precomputation.
             while not r and not self.engine.refill(budget=REFILL_CHUNK):
-                r, _, _ = select.select([conn], [], [], 0.0)
+                r = _readable_now(conn)
             if not r:
                 r = _wait_readable(conn, max(0.0, min(0.2, give_up - time.monotonic())), spin)
             if self.notifier:
@@ -208,12 +228,19 @@ class ControllerServer:
             self.metrics.request_done(time.perf_counter() - t0, bottoms)
 
 
+def _readable_now(conn) -> bool:
+    return tls.pending(conn) > 0 or bool(select.select([conn], [], [], 0.0)[0])
+
+
 def _wait_readable(conn: socket.socket, timeout_s: float, spin: bool) -> bool:
-    """Wait up to ``timeout_s`` for data: in select, or by polling (`realtime.spins`)."""
+    """Wait up to ``timeout_s`` for data: in select, or by polling (`realtime.spins`); data
+    already decrypted inside an SSL socket counts (select cannot see it)."""
+    if tls.pending(conn):
+        return True
     if not spin:
         return bool(select.select([conn], [], [], timeout_s)[0])
     give_up = time.monotonic() + timeout_s
     while time.monotonic() < give_up:
-        if select.select([conn], [], [], 0.0)[0]:
+        if _readable_now(conn):
             return True
     return False

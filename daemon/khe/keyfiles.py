@@ -74,17 +74,26 @@ def write_key_files(pk_path, skd_path, skh_path, pk, skd, skh, overwrite: bool =
     return paths
 
 
-def _read(path, kind: str, secret: bool) -> dict:
+def check_secret_file(path) -> None:
+    """A secret key file must exist and be neither readable nor writable by group or others."""
     path = Path(path)
     try:
         st = path.stat()
     except FileNotFoundError:
         raise KeyFileError(f"{path}: no such key file") from None
-    if secret and st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise KeyFileError(
             f"{path}: secret key file is accessible by group or others (mode {stat.S_IMODE(st.st_mode):04o}); "
             f"run 'chmod 600 {path}'"
         )
+
+
+def _read(path, kind: str, secret: bool) -> dict:
+    path = Path(path)
+    if secret:
+        check_secret_file(path)
+    elif not path.exists():
+        raise KeyFileError(f"{path}: no such key file")
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError) as exc:

@@ -9,9 +9,11 @@ from __future__ import annotations
 import dataclasses
 import select
 import socket
+import ssl
 import time
 
 from khe_stage.daemon.net import address as net_address, protocol
+from khe_stage.daemon.net.tls import client_context, pending
 
 
 class ControllerUnavailable(ConnectionError):
@@ -27,8 +29,10 @@ class ControllerRefused(Exception):
 
 
 class ControllerClient:
-    def __init__(self, address: str, hello: protocol.Hello, max_frame_bytes: int, spin: bool = False):
+    def __init__(self, address: str, hello: protocol.Hello, max_frame_bytes: int, spin: bool = False, tls=None):
         self.address = address
+        self.tls = tls  # net.tls.TlsSettings, or None
+        self._tls_context = client_context(tls) if tls is not None else None
         self.spin = spin  # poll the socket instead of sleeping in select (`realtime.spins`)
         self.hello = hello
         self.max_frame = max_frame_bytes
@@ -54,6 +58,9 @@ class ControllerClient:
         s = None
         try:
             s = net_address.connect(self.address, max(1e-4, deadline - time.monotonic()))
+            if self._tls_context is not None:  # the handshake, within the connect deadline
+                s.settimeout(max(1e-4, deadline - time.monotonic()))
+                s = self._tls_context.wrap_socket(s, server_hostname=self.tls.peer_name)
             s.setblocking(False)
             self.sock = s
             self._send(protocol.frame(protocol.HELLO, 0, dataclasses.replace(self.hello, first_cycle=first_cycle).pack()))
@@ -85,7 +92,7 @@ class ControllerClient:
             try:
                 n = self.sock.send(view)
                 view = view[n:]
-            except BlockingIOError:
+            except (BlockingIOError, ssl.SSLWantWriteError, ssl.SSLWantReadError):
                 if time.monotonic() > give_up:
                     raise OSError("controller is not reading (send buffer full)") from None
                 select.select([], [self.sock], [], 0.001)
@@ -98,13 +105,13 @@ class ControllerClient:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise ReplyTimeout("reply deadline passed")
-            if not self.spin:
+            if not self.spin and not pending(self.sock):  # bytes inside SSL are invisible to select
                 r, _, _ = select.select([self.sock], [], [], left)
                 if not r:
                     raise ReplyTimeout("reply deadline passed")
             try:
                 chunk = self.sock.recv(1 << 16)
-            except BlockingIOError:
+            except (BlockingIOError, ssl.SSLWantReadError, ssl.SSLWantWriteError):
                 continue
             except OSError as exc:
                 self.close()

@@ -160,6 +160,17 @@ SCHEMA = Section(
             {
                 "address": Key("address", "controller address: unix:PATH or tcp:HOST:PORT", "unix:/run/khe-stage/controller.sock"),
                 "max_frame_bytes": Key("int", "hard cap on one frame's payload", 1 << 20, "bytes", min=1024, max=1 << 26),
+                "tls": Section(
+                    {
+                        "certificate": Key("path", "this side's certificate chain (PEM)"),
+                        "key": Key("path", "its private key (PEM; refused when group or others may read it)"),
+                        "ca": Key("path", "the CA certificate that signs both sides' certificates (PEM)"),
+                        "peer_name": Key("str", "the DNS name (subjectAltName) the peer's certificate must carry, e.g. "
+                                                "'controller' in the plant's config, 'plant' in the controller's"),
+                    },
+                    "optional mutual TLS for a tcp: address (net/tls.py)",
+                    optional=True,
+                ),
                 "hello_timeout_s": Key("float", "controller: a peer that has not completed HELLO this long after connecting is dropped",
                                        0.5, "s", min=0.01, max=60),
                 "idle_timeout_s": Key("float", "controller: a plant that sends no complete frame for this long is dropped (the next "
@@ -369,6 +380,8 @@ def _cross_checks(cfg: dict, src: str) -> None:
     if not cfg["daemon"]["reply_deadline_s"] < cfg["daemon"]["state_deadline_s"] < cfg["controller"]["Ts"]:
         _fail(src, "daemon.state_deadline_s", f"must lie between daemon.reply_deadline_s ({cfg['daemon']['reply_deadline_s']} s) "
                                               f"and the period controller.Ts ({cfg['controller']['Ts']} s)")
+    if cfg["transport"]["tls"] is not None and not cfg["transport"]["address"].startswith("tcp:"):
+        _fail(src, "transport.tls", "is for a tcp: address (a Unix socket is protected by its file mode)")
     drv = cfg["driver"].get(cfg["driver"]["name"])
     limit = drv.get("max_current_amperes") if isinstance(drv, dict) else None
     if limit is not None and not cfg["crypto"]["u_bound_amperes"] > limit:

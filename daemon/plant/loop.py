@@ -49,6 +49,7 @@ import numpy as np
 from khe_stage.daemon.encrypted.engines import PlantCrypto
 from khe_stage.daemon.encrypted.matrix import DecPlusResult
 from khe_stage.daemon.net import protocol
+from khe_stage.daemon.net.tls import TlsSettings
 from khe_stage.daemon.net.client import ControllerClient, ControllerRefused, ControllerUnavailable, ReplyTimeout
 from khe_stage.daemon.ops import realtime
 from khe_stage.daemon.plant.record import Component, CycleRecord, Fault, FaultKind, Phase
@@ -167,7 +168,8 @@ class PlantLoop:
         self.now = self.clock.now
         if link is None and hello is None:
             raise ValueError("a socket link needs the HELLO to send (protocol.Hello.of)")
-        self.link = link or ControllerClient(cfg["transport"]["address"], hello, cfg["transport"]["max_frame_bytes"])
+        self.link = link or ControllerClient(cfg["transport"]["address"], hello, cfg["transport"]["max_frame_bytes"],
+                                             tls=TlsSettings.from_config(cfg["transport"]["tls"]))
         self._last_connect_error = None
         self.reply_deadline = d["reply_deadline_s"]
         self.state_deadline = d["state_deadline_s"]
