@@ -62,7 +62,7 @@ def falsify(payload: bytes, pk, n_cols: int = 1) -> bytes:
     (i, pairs), = part.rows.items()
     c = pairs[0][1]
     pairs[0] = (pairs[0][0], c._replace(eps=c.eps * 3 % pk.p))
-    return protocol.pack_part(part.part, part.last, part.eval_bottoms, part.rows, pk.width, part.computed_anyway)
+    return protocol.pack_part(part.part, part.last, part.eval_bottoms, part.rows, pk.width)
 
 
 def virtual(tmp_path, keyset, script=None, request_script=None, seconds=1.0, **sections):
@@ -335,7 +335,7 @@ def fake_controller(address_, engine, pk, behaviours, current, log_path):
                     rows, cols, enc_xi = protocol.unpack_eval(payload, engine.m, engine.n, w)
                     kind = behaviours.get(k) if k is not None and seq % 2 == 1 else None
                     for part, last, bottoms, out, forced in engine.answer(rows, cols, enc_xi):
-                        data = protocol.frame(protocol.EVAL_PART, seq, protocol.pack_part(part, last, bottoms, out, w, forced))
+                        data = protocol.frame(protocol.EVAL_PART, seq, protocol.pack_part(part, last, bottoms, out, w))
                         if kind is None or part == 0:
                             conn.sendall(data)
                         elif kind == "withhold":

@@ -209,3 +209,36 @@ def test_hello_round_trips_and_an_old_version_is_refused_clearly(tmp_path, keyse
         assert ftype == protocol.ERROR and code == protocol.E_MAGIC and "version 1 is not supported" in msg and "version 2" in msg
     finally:
         ctl.stop()
+
+
+def test_experiment_only_products_are_refused_by_a_plant_that_acts_on_bottom(tmp_path, keyset):
+    """The 'detection ignored' products travel in their own frame type; a production plant that
+    receives one refuses it and drops the connection (0 A), it never decrypts them."""
+    from khe_stage.daemon.net.client import ControllerClient, ControllerRefused
+
+    cfg_path = write_config(tmp_path, keyset=keyset, experiment={"ignore_detection": True})
+    ctl = start_controller(tmp_path, cfg_path, ["--attack-socket", str(tmp_path / "attack.sock")])
+    try:
+        from khe_stage.tools.attack import send
+
+        send(tmp_path / "attack.sock", {"cmd": "schedule", "component": [6, 7, 2], "lam": 2, "t0_s": 0.0, "t1_s": 1e6, "Ts": 0.01})
+        from khe_stage.daemon.encrypted.engines import PlantCrypto
+        from khe_stage.daemon.khe import keyfiles
+
+        cfg = config.load(cfg_path)
+        pk = keyfiles.load_public_key(cfg["keys"]["public"])
+        crypto = PlantCrypto(pk, keyfiles.load_decryption_key(cfg["keys"]["decryption"], pk), 1e15, 1e16, 7)
+        for accept in (True, False):
+            client = ControllerClient(cfg["transport"]["address"], _hello_of(cfg_path), 1 << 20, accept_unchecked=accept)
+            client.connect(time.monotonic() + 5)
+            client.send_eval(9, [5, 0, 1, 2, 3, 4], [6], crypto.encrypt_xi([0.01]), pk.width)
+            if accept:  # the experiment's plant gets the u row with the refused product beside it
+                part = client.read_part(9, time.monotonic() + 5, 1, pk.width)
+                assert part.eval_bottoms == [(6, 7, 2)] and (5, 0, 1) in part.computed_anyway
+            else:
+                with pytest.raises(ControllerRefused, match="experiment-only"):
+                    client.read_part(9, time.monotonic() + 5, 1, pk.width)
+                assert not client.connected
+            client.close()
+    finally:
+        ctl.stop()

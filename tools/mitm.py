@@ -180,8 +180,7 @@ class Mitm:
                     part = None  # what follows applies to the replayed frame as it is
                     self.applied.append((k, kind))
         if changed and part is not None:
-            frame = protocol.frame(ftype, seq, protocol.pack_part(part.part, part.last, part.eval_bottoms, part.rows,
-                                                                  self.pk.width, part.computed_anyway))
+            frame = protocol.frame(ftype, seq, protocol.pack_part(part.part, part.last, part.eval_bottoms, part.rows, self.pk.width))
         return due, [frame]
 
     # ---- plumbing -----------------------------------------------------------------------------

@@ -223,7 +223,9 @@ class ControllerServer:
         # One part per row, in the plant's order: the plant decrypts row i while row i+1 is
         # evaluated here, and actuates as soon as the first (u) row is in.
         for part, last, bottoms, out, forced in self.engine.answer(rows, cols, enc_xi, self.compute_anyway):
-            conn.sendall(protocol.frame(protocol.EVAL_PART, seq, protocol.pack_part(part, last, bottoms, out, w, forced)))
+            if forced:  # EXPERIMENT ONLY (detection ignored): the refused products, in a frame of their own
+                conn.sendall(protocol.frame(protocol.UNCHECKED, seq, protocol.pack_unchecked(rows[part], forced, w)))
+            conn.sendall(protocol.frame(protocol.EVAL_PART, seq, protocol.pack_part(part, last, bottoms, out, w)))
         if self.metrics:
             self.metrics.request_done(time.perf_counter() - t0, bottoms)
 

@@ -29,8 +29,10 @@ class ControllerRefused(Exception):
 
 
 class ControllerClient:
-    def __init__(self, address: str, hello: protocol.Hello, max_frame_bytes: int, spin: bool = False, tls=None):
+    def __init__(self, address: str, hello: protocol.Hello, max_frame_bytes: int, spin: bool = False, tls=None,
+                 accept_unchecked: bool = False):
         self.address = address
+        self.accept_unchecked = accept_unchecked  # EXPERIMENT ONLY: take UNCHECKED frames (detection ignored)
         self.tls = tls  # net.tls.TlsSettings, or None
         self._tls_context = client_context(tls) if tls is not None else None
         self.spin = spin  # poll the socket instead of sleeping in select (`realtime.spins`)
@@ -143,7 +145,16 @@ class ControllerClient:
             return ftype, fseq, payload
 
     def read_part(self, seq: int, deadline: float, n: int, width: int) -> protocol.Part:
-        ftype, _, payload = self._read(deadline, seq)
-        if ftype != protocol.EVAL_PART:
-            raise ControllerRefused(f"unexpected frame type 0x{ftype:02x}")
-        return protocol.unpack_part(payload, n, width)
+        unchecked = {}
+        while True:
+            ftype, _, payload = self._read(deadline, seq)
+            if ftype == protocol.UNCHECKED and self.accept_unchecked:
+                unchecked.update(protocol.unpack_unchecked(payload, width))
+                continue
+            if ftype != protocol.EVAL_PART:
+                self.close()
+                raise ControllerRefused(f"unexpected frame type 0x{ftype:02x}"
+                                        + (" (experiment-only products: this plant acts on ⊥)" if ftype == protocol.UNCHECKED else ""))
+            part = protocol.unpack_part(payload, n, width)
+            part.computed_anyway = unchecked
+            return part

@@ -50,8 +50,8 @@ class LocalLink:
             payload = self.request_script(seq, payload)
         rows, cols, enc_xi = protocol.unpack_eval(payload, self.engine.m, self.engine.n, width)
         self._seq = seq
-        self._parts = [protocol.pack_part(part, last, bottoms, out, width, forced)
-                       for part, last, bottoms, out, forced in self.engine.answer(rows, cols, enc_xi)]
+        self._parts = [protocol.pack_part(part, last, bottoms, out, width)
+                       for part, last, bottoms, out, _ in self.engine.answer(rows, cols, enc_xi)]
         self._next = 0
 
     def read_part(self, seq: int, deadline: float, n: int, width: int) -> protocol.Part:

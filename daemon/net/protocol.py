@@ -39,8 +39,14 @@ Frame types and payloads:
          (repeated in each part, so the plant knows of any ⊥ before it actuates);
          u8 r, then r rows: u8 row index, then c pairs of entries (the request's columns, in its
          order), each u8 status + ciphertext
-         (status 0 = valid, 1 = ⊥ from Eval with an all-zero ciphertext, 2 = ⊥ but computed
-         anyway, only when the controller runs with detection ignored for an experiment).
+         (status 0 = valid, 1 = ⊥ from Eval, with an all-zero ciphertext; any other status is
+         malformed).  Parts count from 0 and carry one row each (row 0-based, ⊥ entries 1-based);
+         the ⊥ list covers all rows, so every part repeats it.
+    0x83 UNCHECKED     controller → plant, EXPERIMENT ONLY, never sent by a production controller:
+         u8 row, u8 e, then e entries (u8 position in the column list, u8 θ − 1, ciphertext): the
+         products Eval refused for that row, computed without the checks.  Sent just before
+         that row's EVAL_PART, with its seq, only by a controller run with detection ignored; a
+         plant that does not ignore detection refuses it (and drops the connection).
     0x8F ERROR         either way: u16 code, then a UTF-8 message.  The connection stays open
                        after codes below 100 (a bad request) and is closed after the others.
 
@@ -122,7 +128,8 @@ HELLO_OK, EVAL_PART, ERROR = 0x81, 0x82, 0x8F
 E_MALFORMED, E_SEQUENCE, E_TYPE, E_KEYSET = 1, 2, 3, 4
 E_MAGIC, E_TOO_LARGE, E_TRUNCATED = 100, 101, 102
 
-ST_OK, ST_BOTTOM, ST_BOTTOM_COMPUTED = 0, 1, 2
+ST_OK, ST_BOTTOM = 0, 1
+UNCHECKED = 0x83
 
 SEQ_BASE = 8  # cycle k0's pre-evaluation; 1 … SEQ_BASE − 1 are warm-up requests
 SEQ_LIMIT = 0xFFFFFFFF  # the largest seq a u32 holds
@@ -317,9 +324,8 @@ def unpack_eval(payload: bytes, m: int, n: int, width: int) -> tuple[list[int], 
 
 
 # ---- EVAL_PART ----------------------------------------------------------------------------------
-def pack_part(part: int, last: bool, eval_bottoms, rows: dict, width: int, computed_anyway: dict | None = None) -> bytes:
-    """rows: {row index: [(ct or ⊥, ct or ⊥)] over the request's columns};
-    computed_anyway: {(row, position in the column list, t): ct} for status 2."""
+def pack_part(part: int, last: bool, eval_bottoms, rows: dict, width: int) -> bytes:
+    """rows: {row index: [(ct or ⊥, ct or ⊥)] over the request's columns}."""
     zero = bytes(ct_size(width))
     out = bytearray(struct.pack(">BBH", part, 1 if last else 0, len(eval_bottoms)))
     for i, j, t in eval_bottoms:
@@ -327,20 +333,41 @@ def pack_part(part: int, last: bool, eval_bottoms, rows: dict, width: int, compu
     out.append(len(rows))
     for i, pairs in rows.items():
         out.append(i)
-        for j, pair in enumerate(pairs):
-            for t, c in enumerate(pair):
+        for pair in pairs:
+            for c in pair:
                 if c is BOTTOM:
-                    forced = computed_anyway.get((i, j, t)) if computed_anyway else None
-                    if forced is not None:
-                        out.append(ST_BOTTOM_COMPUTED)
-                        out += pack_ct(forced, width)
-                    else:
-                        out.append(ST_BOTTOM)
-                        out += zero
+                    out.append(ST_BOTTOM)
+                    out += zero
                 else:
                     out.append(ST_OK)
                     out += pack_ct(c, width)
     return bytes(out)
+
+
+def pack_unchecked(row: int, forced: dict, width: int) -> bytes:
+    """EXPERIMENT ONLY: forced = {(row, position, θ − 1): ct} for one row."""
+    items = sorted((key, c) for key, c in forced.items() if key[0] == row)
+    out = bytearray((row, len(items)))
+    for (_, q, t), c in items:
+        out += bytes((q, t)) + pack_ct(c, width)
+    return bytes(out)
+
+
+def unpack_unchecked(payload: bytes, width: int) -> dict:
+    try:
+        row, e = payload[0], payload[1]
+        size, off, out = ct_size(width), 2, {}
+        for _ in range(e):
+            q, t = payload[off], payload[off + 1]
+            if off + 2 + size > len(payload):
+                raise IndexError
+            out[(row, q, t)] = unpack_ct(payload, off + 2, width)
+            off += 2 + size
+        if off != len(payload):
+            raise ProtocolError(E_MALFORMED, "stray bytes after UNCHECKED")
+        return out
+    except IndexError:
+        raise ProtocolError(E_MALFORMED, "truncated UNCHECKED") from None
 
 
 @dataclass
@@ -349,7 +376,7 @@ class Part:
     last: bool
     eval_bottoms: list  # [(i, j, θ)], 1-based
     rows: dict  # {row: [(ct or ⊥, ct or ⊥)] over the request's columns}
-    computed_anyway: dict  # {(row, position, t): ct} (0-based), status-2 entries
+    computed_anyway: dict = None  # EXPERIMENT ONLY: {(row, position, t): ct} from a preceding UNCHECKED
 
 
 def unpack_part(payload: bytes, n: int, width: int) -> Part:
@@ -362,7 +389,7 @@ def unpack_part(payload: bytes, n: int, width: int) -> Part:
         r = payload[off]
         off += 1
         size = ct_size(width)
-        rows, forced = {}, {}
+        rows = {}
         for _ in range(r):
             i = payload[off]
             off += 1
@@ -377,16 +404,14 @@ def unpack_part(payload: bytes, n: int, width: int) -> Part:
                     off += 1 + size
                     if status == ST_OK:
                         pair.append(c)
-                    elif status in (ST_BOTTOM, ST_BOTTOM_COMPUTED):
+                    elif status == ST_BOTTOM:
                         pair.append(BOTTOM)
-                        if status == ST_BOTTOM_COMPUTED:
-                            forced[(i, j, t)] = c
                     else:
                         raise ProtocolError(E_MALFORMED, f"unknown entry status {status}")
                 pairs.append(tuple(pair))
             rows[i] = pairs
         if off != len(payload):
             raise ProtocolError(E_MALFORMED, f"{len(payload) - off} stray bytes after EVAL_PART")
-        return Part(part, bool(last), bottoms, rows, forced)
+        return Part(part, bool(last), bottoms, rows, {})
     except (IndexError, struct.error):
         raise ProtocolError(E_MALFORMED, "truncated EVAL_PART") from None

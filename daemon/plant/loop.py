@@ -168,14 +168,14 @@ class PlantLoop:
         self.now = self.clock.now
         if link is None and hello is None:
             raise ValueError("a socket link needs the HELLO to send (protocol.Hello.of)")
+        self.detection = detection or Detection()
         self.link = link or ControllerClient(cfg["transport"]["address"], hello, cfg["transport"]["max_frame_bytes"],
-                                             tls=TlsSettings.from_config(cfg["transport"]["tls"]))
+                                             tls=TlsSettings.from_config(cfg["transport"]["tls"]), accept_unchecked=self.detection.ignores)
         self._last_connect_error = None
         self.reply_deadline = d["reply_deadline_s"]
         self.state_deadline = d["state_deadline_s"]
         self.latch_policy = d["on_fault"] == "latch"
         self.reinit_after = d["reinit_after_cycles"]
-        self.detection = detection or Detection()
         self.backoff0, self.backoff_max = d["reconnect_initial_s"], d["reconnect_max_s"]
         self.cyclelog = cyclelog
         self.metrics = metrics
