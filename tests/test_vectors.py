@@ -88,3 +88,17 @@ def test_the_protocol_docstrings_example_exchange():
     assert [tuple(c) for c in part.rows[5][0]] == [tuple(ct(V["eval"][i]["eval"])) for i in (0, 1)]
     magic, version, ftype, seq, length = protocol.HEADER.unpack(frames["EVAL_PART"][:12])
     assert (magic, version, ftype, seq, length) == (b"KS", 2, 0x82, 9, len(frames["EVAL_PART"]) - 12)
+
+
+def test_sequence_numbers_at_the_u32_boundary():
+    from khe_stage.daemon.net import protocol
+
+    # the last cycle one connection can carry: its y column is exactly 2^32 − 1
+    k0 = 123_456
+    last = k0 + (protocol.SEQ_LIMIT - protocol.SEQ_BASE - 1) // 2
+    assert protocol.seq_of(last, True, k0) == protocol.SEQ_LIMIT == 2**32 - 1
+    assert protocol.seq_of(last + 1, True, k0) > protocol.SEQ_LIMIT  # the loop opens a new connection before this
+    assert protocol.cycle_of_seq(protocol.SEQ_LIMIT, k0) == last and protocol.cycle_of_seq(protocol.SEQ_BASE, last + 1) == last + 1
+    f = protocol.frame(protocol.EVAL, protocol.SEQ_LIMIT, b"")
+    assert protocol.HEADER.unpack(f)[3] == protocol.SEQ_LIMIT
+    assert protocol.cycle_of_seq(protocol.SEQ_BASE - 1) is None  # a warm-up

@@ -4,13 +4,18 @@ Everything is big-endian.  A connection carries frames; each frame is a 12-byte 
 
     offset size  field
     0      2     magic  b"KS"
-    2      1     version = 1
+    2      1     version = 2
     3      1     type (below)
     4      4     seq: u32, the request's sequence number, echoed in every reply frame
     8      4     length: u32, payload bytes; a frame longer than the receiver's cap
                  (transport.max_frame_bytes) is refused and the connection closed
 
 A ciphertext is 4·W + 32 bytes: x0, x1, ε, π̂ each as W = ceil(ℓ/8) bytes, then η (32 bytes).
+The scheme's hashes (`khe.types`): δ = Γ(x0, x1, ε, π̂) = SHA-256(b"khe-stage/v1/Gamma\0" ‖ x0 ‖ x1
+‖ ε ‖ π̂, each W bytes big-endian) as an integer, mod q; η = f(z) = SHA-256(b"khe-stage/v1/f\0" ‖ z,
+W bytes), the raw 32-byte digest.  The key-set fingerprint is the first 16 hex digits of
+SHA-256(b"khe-stage/v1/pk\0" ‖ p ‖ g0 ‖ g1 ‖ s ‖ ŝ ‖ s̃0 ‖ s̃1, each W bytes).  tests/vectors/khe_v1.json
+holds frozen examples of all of these.
 
 Frame types and payloads:
 
@@ -30,6 +35,7 @@ Frame types and payloads:
          u8 k, then k row indices (0-based) in the order the plant wants them (u row first),
          u8 c, then c column indices j (0-based) of the ξ components carried,
          then c pairs of ciphertexts Enc(ξ̄_j^1), Enc(ξ̄_j^2), in that column order.
+         Both lists must be non-empty, without duplicates and within Φ's shape (else ERROR 1).
          seq must be larger than every earlier EVAL's seq on this connection.
          (The plant sends the columns it knows before sampling, x̌(t) and r(t), ahead of time,
          and only y(t) at the sampling instant; see plant_loop.)
