@@ -433,3 +433,22 @@ def test_sequence_numbers_roll_over_to_a_new_connection(tmp_path, keyset, monkey
     cycles = [proto.cycle_of_seq(seq, k0) for k0, seq in seen if seq >= proto.SEQ_BASE]
     assert cycles == sorted(cycles) and set(cycles) == set(range(101))  # every cycle's requests, numbered right
     assert not any(r.faults for r in sink.recs)  # in virtual time the new connection costs nothing
+
+
+def test_an_overrun_latches_like_any_other_fault(tmp_path, keyset):
+    K = 30
+
+    def script(seq, part, payload):
+        if seq == y_seq(K) and part == 5:
+            loop_ref[0].clock.advance(0.015)  # the cycle's last part comes so late that the cycle overruns
+        return payload
+
+    loop_ref = []
+    loop, _, _, _ = virtual_loop(tmp_path, keyset, script, log=False, reference=STEP, daemon={"on_fault": "latch"})
+    loop_ref.append(loop)
+    sink = loop.cyclelog = Records()
+    run_virtual(loop, None, 0.6)
+    rec = sink.by_k()[K]
+    assert [f.kind for f in rec.faults] == [FaultKind.OVERRUN] and rec.u_a == 0.0
+    later = [r for r in sink.recs if r.k > K]
+    assert later and all(r.fault.kind is FaultKind.LATCHED and r.u_a == 0.0 for r in later)

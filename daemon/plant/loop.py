@@ -413,9 +413,7 @@ class PlantLoop:
             self._bounds_run += 1  # the held x̌ itself is out of range (not y, not r)
         elif f.kind in (FaultKind.BOTTOM, FaultKind.CONSISTENCY):
             self._bounds_run = 0  # an attack: never re-initialise in answer to it
-        if f is not None and self.latch_policy and not self.latched and f.kind is not FaultKind.LATCHED:
-            self.latched = True
-            log.warning("latched at 0 A after %s; SIGUSR1 re-arms", f)
+        self._latch_on(f)
         if self._reinit_pending or (not self.latch_policy and self.reinit_after and self._bounds_run >= self.reinit_after):
             if not math.isnan(rec.y_m):
                 self.x_check = self.design.initial_state(rec.r_m, rec.y_m)
@@ -423,6 +421,12 @@ class PlantLoop:
                 self._bounds_run = 0
                 self._reinit_pending = False
                 log.warning("controller state re-initialised from the measurement (y = %.6g m)", rec.y_m)
+
+    def _latch_on(self, f: Fault | None) -> None:
+        """Policy 'latch': the first fault (of any kind, an overrun too) holds 0 A until re-armed."""
+        if f is not None and self.latch_policy and not self.latched and f.kind is not FaultKind.LATCHED:
+            self.latched = True
+            log.warning("latched at 0 A after %s; SIGUSR1 re-arms", f)
 
     def _state_bound_failed(self, xi) -> bool:
         n = self.design.n_state
@@ -527,9 +531,11 @@ class PlantLoop:
 
     def _schedule(self, n_cycles: int) -> None:
         """Cycles at t_0 + k T_s (absolute deadlines); an overrun zeroes and skips ahead."""
-        t_start = self.t_start = self.now() + self.Ts
-        self.pre = self._pre_phase(0, t_start - self.Ts)
+        self.pre = self._pre_phase(0, self.now())
         self.crypto.refill()
+        # the schedule starts once cycle 0's pre-evaluation is in hand, not a fixed period after
+        # it began: a slow first exchange must not make cycle 0 start late and overrun
+        t_start = self.t_start = self.now() + 0.2 * self.Ts
         if self.notifier:
             self.notifier.ready(f"running {n_cycles} cycles")
         k = 0
@@ -547,6 +553,7 @@ class PlantLoop:
                 first, missed = not rec.faults, rec.timed_out
                 _Output(self, rec).fail(Fault(FaultKind.OVERRUN, Phase.SCHEDULE, detail="the cycle ended after the next period began",
                                               known_at=next_deadline))
+                self._latch_on(rec.fault)
                 next_k = int(math.floor((self.now() - t_start) / self.Ts)) + 1
                 self.stats.skipped(k + 1, next_k - k - 1)
                 if self.metrics is not None:
