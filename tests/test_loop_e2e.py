@@ -277,8 +277,11 @@ def test_an_overrun_writes_zero_at_once_and_counts_every_skipped_period(tmp_path
                 self.reads_then = RecordingDriver.reads
                 time.sleep(0.035)
 
+        skipped = None
+
         def overrun(self, skipped, newly_missed=True, zeroed_by_it=True):
-            self.skipped = skipped
+            if self.stalled_at is not None and self.skipped is None:  # the stalled cycle's own overrun
+                self.skipped = skipped
 
     cfg_path = write_config(tmp_path, keyset=keyset, reference={"profile": "steps", "steps": [[0.0, 0.02]]})
     cfg = config.load(cfg_path)
