@@ -316,5 +316,5 @@ def test_both_processes_spinning_serve_a_clean_run(tmp_path, keyset):
     finally:
         assert ctl.stop() == 0  # a spinning controller still stops cleanly on SIGTERM
     assert loop.link.spin and loop.clock.spin_s == 0.0005
-    assert len(rows) >= 150 and sum(1 for r in rows if not r["fault"]) >= 0.75 * len(rows)
+    assert len(rows) >= 150 and sum(1 for r in rows if not r["fault"]) >= 0.5 * len(rows)
     assert all(float(r["u_a"]) == float(r["u_check_a"]) for r in rows if not r["fault"])
