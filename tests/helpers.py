@@ -20,9 +20,11 @@ def write_config(tmp: Path, base: str = "sim-dob-pid.yaml", keyset=None, **secti
     doc["keys"] = {"public": str(tmp / "keys/pk.json"), "decryption": str(tmp / "keys/skd.json"),
                    "homomorphic": str(tmp / "keys/skh.json"), "enc_phi": str(tmp / "keys/phi.enc.json"), "bits": 120}
     doc["transport"] = {"address": f"unix:{tmp / 'ctl.sock'}"}
-    # No CPU pinning in tests: the test process also runs proxies and helpers beside the loop.
-    doc["daemon"]["realtime"] = {}
-    doc["controller_process"] = {"realtime": {}}
+    # As shipped (config/sim-dob-pid.yaml): the loop on CPU 0, the controller on CPU 1, SCHED_FIFO
+    # with blocking waits where allowed (else spinning), each CPU kept awake.  The loop thread gets
+    # its scheduler back after each run; helper threads started before it keep every CPU.
+    doc["daemon"]["realtime"] = {"priority": 80, "cpus": [0], "keep_awake": True}
+    doc["controller_process"] = {"realtime": {"priority": 70, "cpus": [1], "keep_awake": True}}
     for name, values in sections.items():
         doc[name] = {**(doc.get(name) or {}), **values} if isinstance(values, dict) else values
     tmp.mkdir(parents=True, exist_ok=True)

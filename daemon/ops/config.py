@@ -95,7 +95,7 @@ def _realtime_section(gc_when: str) -> Section:
                 "auto",
                 choices=("auto", "spin", "block"),
             ),
-            "keep_awake": Key("bool", "run an idle-priority busy process on each of cpus, so a VM's vCPU never halts while "
+            "keep_awake": Key("bool", "run an idle-priority busy process on each of cpus (only with cpus), so a VM's vCPU never halts while "
                               "the loop sleeps (see realtime.keep_awake); not for bare metal", False),
             "spin_before_deadline_s": Key(
                 "float", "daemon only, when spinning: sleep until this long before the next period, then spin", 0.0005, "s", min=0, max=0.1

@@ -31,11 +31,21 @@ class RealtimeState:
     fifo: bool
     spin: bool
     keep_awake: tuple = ()  # the idle-priority busy processes of `keep_awake`, if any
+    previous: tuple | None = None  # (affinity, policy, priority) before `apply`
 
     def release(self) -> None:
+        """Stop the keep-awake processes and give the thread back its scheduler and CPUs (a
+        library call must not leave its caller running SCHED_FIFO on one CPU)."""
         for proc in self.keep_awake:
             proc.kill()
             proc.wait()
+        if self.previous is not None:
+            affinity, policy, priority = self.previous
+            try:
+                os.sched_setscheduler(0, policy, os.sched_param(priority))
+                os.sched_setaffinity(0, affinity)
+            except OSError as exc:
+                log.warning("realtime: could not restore the scheduler (%s)", exc)
 
     @property
     def wait(self) -> str:
@@ -48,6 +58,7 @@ def apply(rt: dict, who: str = "daemon") -> RealtimeState:
     Where SCHED_FIFO is refused (not root, no RLIMIT_RTPRIO) and not required, the process goes on
     under SCHED_OTHER, and ``wait: auto`` then spins on a pinned CPU instead of blocking."""
     refused = []
+    previous = (os.sched_getaffinity(0), os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
 
     def refuse(what: str, why: str):
         msg = f"realtime: {what} refused ({why})"
@@ -72,7 +83,7 @@ def apply(rt: dict, who: str = "daemon") -> RealtimeState:
             refuse("mlockall", os.strerror(ctypes.get_errno()))
     fifo = bool(rt["priority"]) and os.sched_getscheduler(0) == os.SCHED_FIFO
     awake = tuple(keep_awake(rt["cpus"])) if rt.get("keep_awake") and rt["cpus"] else ()
-    state = RealtimeState(tuple(refused), fifo, spins(rt, fifo), awake)
+    state = RealtimeState(tuple(refused), fifo, spins(rt, fifo), awake, previous)
     where = f"CPU {','.join(str(int(c)) for c in rt['cpus'])}" if rt["cpus"] else "any CPU"
     sched = f"SCHED_FIFO {rt['priority']}" if fifo else "SCHED_OTHER"
     fallback = " (SCHED_FIFO refused: fell back)" if rt["priority"] and not fifo else ""
@@ -153,7 +164,8 @@ PR_SET_PDEATHSIG = 1
 
 
 def keep_awake(cpus) -> list:
-    """One SCHED_IDLE busy process per CPU, so that the CPU never halts while the loop sleeps.
+    """One SCHED_IDLE busy process per configured CPU, so that the CPU never halts while the loop
+    sleeps (only with ``cpus``: unpinned, the measured result was worse, not better).
 
     Why: on a VM a halted vCPU is descheduled by the host and takes 0.1–1 ms or more to run again
     when the loop's timer or socket wakes it (`khe-stage bench-wakeup`).  A busy task at idle
