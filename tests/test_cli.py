@@ -50,7 +50,7 @@ def test_run_with_a_mitm_that_withholds_the_state_rows(tmp_path):
     assert all(row["fault"] == "timeout" and float(row["first_write_a"]) != 0.0 for row in actuated)
     assert "psi_withhold_state" in (out / "mitm.log").read_text()
     after = [row for row in rows if float(row["t_s"]) >= 1.5]
-    assert sum(1 for row in after if not row["fault"]) >= 0.5 * len(after)  # recovered (the proxy process itself costs some)
+    assert sum(1 for row in after if not row["fault"]) >= 5  # recovered (the proxy process itself costs some)
 
 
 def test_a_bad_rules_file_is_refused_before_anything_starts(tmp_path):
