@@ -242,3 +242,39 @@ def test_experiment_only_products_are_refused_by_a_plant_that_acts_on_bottom(tmp
             client.close()
     finally:
         ctl.stop()
+
+
+def test_a_socket_is_owned_live_ones_and_regular_files_are_never_removed(tmp_path):
+    from khe_stage.daemon.errors import UserError
+    from khe_stage.daemon.net import address as net_address
+
+    addr = f"unix:{tmp_path / 'a.sock'}"
+    live = net_address.listen(addr)
+    try:
+        with pytest.raises(UserError, match="already listens there"):
+            net_address.listen(addr)  # a second controller must not steal a live one's socket
+    finally:
+        live.close()
+    net_address.listen(addr).close()  # now stale (nobody listens): replaced
+    (tmp_path / "file").write_text("precious")
+    with pytest.raises(UserError, match="is not a socket; refusing to delete it"):
+        net_address.listen(f"unix:{tmp_path / 'file'}")
+    assert (tmp_path / "file").read_text() == "precious"
+
+
+def test_two_runs_of_the_same_config_at_once_do_not_collide(tmp_path, keyset):
+    cfg = write_config(tmp_path, keyset=keyset)
+    runs = [subprocess.Popen([sys.executable, "-m", "khe_stage.tools.cli", "run", "--config", str(cfg), "--out", str(tmp_path / f"out{i}"),
+                              "--duration", "1.5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (1, 2)]
+    import json
+    import re
+
+    addresses = set()
+    for i, r in enumerate(runs, 1):
+        out, err = r.communicate(timeout=120)
+        assert r.returncode == 0, err
+        s = json.loads((tmp_path / f"out{i}" / "summary.json").read_text())
+        assert s["cycles"] > s["zeroed_cycles"]  # it ran (two real-time runs on two cores compete for them)
+        log = (tmp_path / f"out{i}" / "controller.log").read_text()
+        addresses.update(re.findall(r"controller listening on (unix:\S+)", log))
+    assert len(addresses) == 2  # each run had its own controller on its own private socket

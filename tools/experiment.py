@@ -236,7 +236,6 @@ def main(args) -> int:
     for n, (name, cfg, attack) in enumerate(plan, 1):
         print(f"[{n}/{len(plan)}] {name} ...", file=sys.stderr, flush=True)
         cfg = copy.deepcopy(cfg)
-        cfg["transport"] = dict(cfg["transport"], address=f"unix:{(out / name / 'ctl.sock').resolve()}")
         summaries[name] = run(cfg, out / name, duration=args.duration, attack=attack)
         logs[name] = _load_log(out / name / "log.csv")
         sm = summaries[name]

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -163,6 +164,12 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
         raise UserError(f"{cfg.get('_source', 'config')}: transport.tls: `khe-stage run` starts its own controller beside it; "
                         "TLS is for the two services, each with its own certificate (README, 'The controller link')")
     out.mkdir(parents=True, exist_ok=True)
+    private = None
+    if cfg["transport"]["address"].startswith("unix:"):
+        # a private socket per run (short: Unix socket paths are limited to 107 bytes), so that
+        # runs of the same config by two users or two CI jobs never meet
+        private = Path(tempfile.mkdtemp(prefix="khe-run-")) / "ctl.sock"
+        cfg = dict(cfg, transport=dict(cfg["transport"], address=f"unix:{private}"))
     ensure_keys(cfg)
     encrypt_phi(cfg)
     ctl_cfg = controller_config(cfg, out / "controller.yaml")
@@ -201,6 +208,8 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
         if proxy is not None:
             proxy.stop()
         rc = controller.stop()
+        if private is not None:
+            shutil.rmtree(private.parent, ignore_errors=True)
         if cyclelog is not None:
             cyclelog.close()
         if summary is None:  # a failed run still leaves what it recorded

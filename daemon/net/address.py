@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import socket
+import stat
 from pathlib import Path
 
 from khe_stage.daemon.errors import UserError
@@ -38,15 +39,36 @@ def _family(kind: str, where) -> int:
 BACKLOG = 16
 
 
+def _clear_stale(path: Path, address: str) -> None:
+    """Remove a stale Unix socket left by a process that died; refuse anything else there."""
+    if not (path.exists() or path.is_symlink()):
+        return
+    if path.is_symlink() or not stat.S_ISSOCK(path.lstat().st_mode):
+        raise UserError(f"{address}: {path} exists and is not a socket; refusing to delete it")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.settimeout(0.5)
+        probe.connect(str(path))
+    except (ConnectionRefusedError, FileNotFoundError):
+        path.unlink(missing_ok=True)  # nobody listens: stale
+        return
+    except OSError:
+        pass  # e.g. a full backlog: someone is there
+    finally:
+        probe.close()
+    raise UserError(f"{address}: a controller already listens there; stop it, or give this one another transport.address")
+
+
 def listen(address: str, backlog: int = BACKLOG) -> socket.socket:
-    """A listening socket at ``address`` (a stale Unix socket file from an earlier run is replaced)."""
+    """A listening socket at ``address``.  A stale Unix socket from an earlier run is replaced; a
+    live one (another controller) or a file that is not a socket is refused, never deleted."""
     kind, where = parse_address(address)
+    if kind == "unix":
+        _clear_stale(Path(where), address)
     s = socket.socket(_family(kind, where), socket.SOCK_STREAM)
     if kind == "unix":
         path = Path(where)
         path.parent.mkdir(parents=True, exist_ok=True)
-        if path.exists() or path.is_symlink():
-            path.unlink()
         s.bind(str(path))
         os.chmod(path, 0o660)
     else:
