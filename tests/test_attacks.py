@@ -57,9 +57,9 @@ def test_paper_cases_detected_on_the_first_cycle_localized_and_zeroed(tmp_path, 
     tag = f"{component[0]}.{component[1]}.{component[2]}@eval"
     assert answered and all(r["bottoms"] == tag for r in answered)  # the attacked component, only it
     assert dets and all(d["component"] == component and d["where"] == "eval" for d in dets)
-    # detected on the first attacked cycle that was answered (a slow host may skip or time out the
-    # very first one)
-    assert dets[0]["t"] == float(answered[0]["t_s"]) and (answered[0] is not inside[0] or dets[0]["t"] == 1.5)
+    # detected from the first attacked cycle on, at the latest on the first one that was answered
+    # (a slow host may skip the very first, or time it out after its ⊥ report came in)
+    assert 1.5 <= dets[0]["t"] <= float(answered[0]["t_s"]) and (answered[0] is not inside[0] or dets[0]["t"] == 1.5)
     ys = [float(r["y_m"]) for r in inside]
     assert max(ys) - min(ys) < 1e-3  # the stage holds its position (it was at rest at 2 cm)
     after = window(rows, 2.1, 3.0)
