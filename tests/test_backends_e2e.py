@@ -40,5 +40,6 @@ def test_closed_loop_on_the_can_back_end(tmp_path, keyset):
         ctl.stop()
     clean = [r for r in rows if not r["fault"]]
     assert len(clean) >= 0.25 * len(rows)  # (timing on a shared machine varies; the position is the point)
-    assert abs(float(rows[-1]["y_m"]) - 0.01) < 0.002  # the drive node's stage followed the reference
+    measured = [float(r["y_m"]) for r in rows if r["y_m"] != "nan"]  # (a read that timed out gives no sample)
+    assert abs(measured[-1] - 0.01) < 0.002  # the drive node's stage followed the reference
     assert loop.driver.bus is None  # closed: safe state, bus released
