@@ -65,10 +65,18 @@ def falsify(payload: bytes, pk, n_cols: int = 1) -> bytes:
     return protocol.pack_part(part.part, part.last, part.eval_bottoms, part.rows, pk.width)
 
 
-def virtual(tmp_path, keyset, script=None, request_script=None, seconds=1.0, **sections):
+def prepared(tmp_path, keyset, script=None, request_script=None, **sections):
+    """A virtual-time loop on a recording driver, its records kept in a sink: (loop, sink).
+
+    A script that needs the loop itself is attached afterwards (``loop.link.script = ...``)."""
     sections.setdefault("reference", STEP)
-    loop, _, engine, clock = virtual_loop(tmp_path, keyset, script, request_script, log=False, driver_class=RecordingDriver, **sections)
+    loop, _, _, _ = virtual_loop(tmp_path, keyset, script, request_script, log=False, driver_class=RecordingDriver, **sections)
     sink = loop.cyclelog = Records()
+    return loop, sink
+
+
+def virtual(tmp_path, keyset, script=None, request_script=None, seconds=1.0, **sections):
+    loop, sink = prepared(tmp_path, keyset, script, request_script, **sections)
     summary = run_virtual(loop, None, seconds)
     return loop, sink, summary
 
@@ -94,18 +102,17 @@ def test_bottom_in_a_state_row_zeroes_before_the_rest_of_the_reply_is_read(tmp_p
     K = 50
     seen = {}
 
+    loop, sink = prepared(tmp_path, keyset)
+
     def script(seq, part, payload):
         if seq == y_seq(K) and part == 1:
-            return falsify(payload, loop_ref[0].crypto.pk)
+            return falsify(payload, loop.crypto.pk)
         if seq == y_seq(K) and part == 2:
-            seen["current when part 2 was read"] = loop_ref[0].driver.last_current_a
+            seen["current when part 2 was read"] = loop.driver.last_current_a
         return payload
 
-    loop_ref = []
-    cfg_loop, _, _, _ = virtual_loop(tmp_path, keyset, script, log=False, driver_class=RecordingDriver, reference=STEP)
-    loop_ref.append(cfg_loop)
-    sink = cfg_loop.cyclelog = Records()
-    run_virtual(cfg_loop, None, 1.0)
+    loop.link.script = script
+    run_virtual(loop, None, 1.0)
     rec = sink.by_k()[K]
     assert rec.first_write_a != 0.0
     assert (rec.fault.kind, rec.fault.phase) == (FaultKind.BOTTOM, Phase.STATE_ROWS)
@@ -241,17 +248,16 @@ def test_a_persistent_bottom_is_never_answered_by_reinitialisation(tmp_path, key
 def test_rearm_clears_the_latch_and_restarts_from_the_measurement(tmp_path, keyset):
     K, REARM = 30, 60
 
+    loop, sink = prepared(tmp_path, keyset, daemon={"on_fault": "latch"})
+
     def script(seq, part, payload):
         if seq == y_seq(K) and part == 0:
             return None  # one missed u row: under 'latch' the loop stays at 0 A ...
         if seq == pre_seq(REARM) and part == 0:
-            loop_ref[0].rearm()  # ... until the operator re-arms (SIGUSR1)
+            loop.rearm()  # ... until the operator re-arms (SIGUSR1)
         return payload
 
-    loop_ref = []
-    loop, _, _, _ = virtual_loop(tmp_path, keyset, script, log=False, reference=STEP, daemon={"on_fault": "latch"})
-    loop_ref.append(loop)
-    sink = loop.cyclelog = Records()
+    loop.link.script = script
     run_virtual(loop, None, 1.0)
     held = [sink.by_k()[k] for k in range(K + 1, REARM)]
     assert all(r.fault.kind is FaultKind.LATCHED and r.u_a == 0.0 for r in held)
@@ -424,10 +430,8 @@ def test_sequence_numbers_roll_over_to_a_new_connection(tmp_path, keyset, monkey
 
     monkeypatch.setattr(proto, "SEQ_LIMIT", proto.SEQ_BASE + 2 * 40 + 1)
     seen = []
-    loop, _, _, _ = virtual_loop(tmp_path, keyset, log=False, reference=STEP,
-                                 request_script=lambda seq, payload: seen.append((loop_ref[0].link.first_cycle, seq)) or payload)
-    loop_ref = [loop]
-    sink = loop.cyclelog = Records()
+    loop, sink = prepared(tmp_path, keyset)
+    loop.link.request_script = lambda seq, payload: seen.append((loop.link.first_cycle, seq)) or payload
     run_virtual(loop, None, 1.0)
     assert loop.link.connects == 3 and all(seq <= proto.SEQ_LIMIT for _, seq in seen)
     cycles = [proto.cycle_of_seq(seq, k0) for k0, seq in seen if seq >= proto.SEQ_BASE]
@@ -438,15 +442,14 @@ def test_sequence_numbers_roll_over_to_a_new_connection(tmp_path, keyset, monkey
 def test_an_overrun_latches_like_any_other_fault(tmp_path, keyset):
     K = 30
 
+    loop, sink = prepared(tmp_path, keyset, daemon={"on_fault": "latch"})
+
     def script(seq, part, payload):
         if seq == y_seq(K) and part == 5:
-            loop_ref[0].clock.advance(0.015)  # the cycle's last part comes so late that the cycle overruns
+            loop.clock.advance(0.015)  # the cycle's last part comes so late that the cycle overruns
         return payload
 
-    loop_ref = []
-    loop, _, _, _ = virtual_loop(tmp_path, keyset, script, log=False, reference=STEP, daemon={"on_fault": "latch"})
-    loop_ref.append(loop)
-    sink = loop.cyclelog = Records()
+    loop.link.script = script
     run_virtual(loop, None, 0.6)
     rec = sink.by_k()[K]
     assert [f.kind for f in rec.faults] == [FaultKind.OVERRUN] and rec.u_a == 0.0
