@@ -1,4 +1,7 @@
-"""The optimised path is the oracle, arranged differently: same inputs, same outputs."""
+"""The optimised paths are the oracle, arranged differently: same inputs, same outputs.
+
+Every test runs on both implementations: `FastKHE` (pure gmpy2) and `KernelKHE` (the compiled
+kernel; tests/test_kernel.py fails where it could have been built and was not)."""
 import dataclasses
 import secrets
 
@@ -7,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from khe_stage.daemon.khe import textbook as T
+from khe_stage.daemon.khe import kernel
 from khe_stage.daemon.khe.fast import FastKHE
 from khe_stage.daemon.khe.types import BOTTOM, Ciphertext, f_hash, gamma_hash
 
@@ -17,10 +21,19 @@ def element(pk, k):
     return pow(pk.g0, k % pk.q or 1, pk.p)
 
 
+IMPLS = ["gmpy2", pytest.param("c-gmp", marks=pytest.mark.skipif(not kernel.compiled_available(), reason=kernel.name()))]
+
+
+@pytest.fixture(scope="module", params=IMPLS)
+def impl(request):
+    """The class under test: FastKHE or KernelKHE."""
+    return FastKHE if request.param == "gmpy2" else kernel.KernelKHE
+
+
 @pytest.fixture(scope="module")
-def fast(keyset):
+def fast(keyset, impl):
     pk, skd, skh = keyset
-    return FastKHE(pk, skd=skd), FastKHE(pk, skh=skh)
+    return impl(pk, skd=skd), impl(pk, skh=skh)
 
 
 @settings(max_examples=30, deadline=None)
@@ -65,7 +78,14 @@ def _variants(pk, c):
         yield c._replace(**{name: getattr(c, name) * lam % pk.p})
         yield c._replace(**{name: pk.p - 1})
         yield c._replace(**{name: 0})
+        yield c._replace(**{name: pk.p})
+        yield c._replace(**{name: -getattr(c, name)})
+        yield c._replace(**{name: getattr(c, name) + (pk.p << 64)})  # wider than an element
+        yield c._replace(**{name: float(getattr(c, name))})
+        yield c._replace(**{name: True})
     yield c._replace(eta=bytes(32))
+    yield c._replace(eta=bytearray(c.eta))  # the same η as bytearray: as valid as bytes
+    yield list(c)  # any 5-element iterable unpacks, in the oracle as here
     yield c._replace(eta=c.eta[:16])
     yield "garbage"
     yield None
@@ -73,11 +93,11 @@ def _variants(pk, c):
 
 
 @pytest.mark.parametrize("with_alpha", [True, False], ids=["alpha", "no-alpha"])
-def test_dec_and_verify_agree_with_the_oracle_on_valid_falsified_and_malformed(keyset, fast, with_alpha):
+def test_dec_and_verify_agree_with_the_oracle_on_valid_falsified_and_malformed(keyset, fast, impl, with_alpha):
     pk, skd, skh = keyset
     _, ctrl = fast
     assert skd.alpha is not None  # Gen keeps α; the other case is a key file written without it
-    plant = FastKHE(pk, skd=skd if with_alpha else dataclasses.replace(skd, alpha=None))
+    plant = impl(pk, skd=skd if with_alpha else dataclasses.replace(skd, alpha=None))
     base = [T.enc(pk, element(pk, k)) for k in (2, 3, 5)]
     base.append(T.eval_(pk, skh, base[0], base[1]))
     cases = [v for c in base for v in _variants(pk, c)]
@@ -91,12 +111,12 @@ def test_dec_and_verify_agree_with_the_oracle_on_valid_falsified_and_malformed(k
         assert (fv is BOTTOM) == (oracle_eval is BOTTOM)
 
 
-def test_a_key_without_skd_cannot_decrypt(keyset):
+def test_a_key_without_skd_cannot_decrypt(keyset, impl):
     pk, _, skh = keyset
     with pytest.raises(PermissionError):
-        FastKHE(pk, skh=skh).dec(T.enc(pk, element(pk, 2)))
+        impl(pk, skh=skh).dec(T.enc(pk, element(pk, 2)))
     with pytest.raises(PermissionError):
-        FastKHE(pk).verify(T.enc(pk, element(pk, 2)))
+        impl(pk).verify(T.enc(pk, element(pk, 2)))
 
 
 def _insider_non_dh_ciphertext(pk, skd, m):
@@ -125,10 +145,10 @@ def test_a_non_dh_pair_takes_the_general_path_and_still_equals_the_oracle(keyset
     assert plant.dec_many([odd, odd._replace(eta=bytes(32))]) == [m, BOTTOM]
 
 
-def test_an_alpha_of_another_key_is_refused(keyset):
+def test_an_alpha_of_another_key_is_refused(keyset, impl):
     pk, skd, _ = keyset
     with pytest.raises(ValueError, match="alpha"):
-        FastKHE(pk, skd=dataclasses.replace(skd, alpha=skd.alpha + 1))
+        impl(pk, skd=dataclasses.replace(skd, alpha=skd.alpha + 1))
 
 
 def test_batched_randomizers_are_six_powers_of_one_fresh_omega(keyset, fast):

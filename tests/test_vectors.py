@@ -14,7 +14,12 @@ import pytest
 
 from khe_stage.daemon.encrypted import encoder
 from khe_stage.daemon.khe import textbook
+from khe_stage.daemon.khe import kernel
 from khe_stage.daemon.khe.fast import FastKHE
+
+IMPLS = [pytest.param(FastKHE, id="gmpy2"),
+         pytest.param(getattr(kernel, "KernelKHE"), id="c-gmp",
+                      marks=pytest.mark.skipif(not kernel.compiled_available(), reason=kernel.name()))]
 from khe_stage.daemon.khe.types import Ciphertext, DecryptionKey, PublicKey, f_hash, gamma_hash
 
 V = json.loads((Path(__file__).parent / "vectors" / "khe_v1.json").read_text())
@@ -34,14 +39,15 @@ def test_the_key_set_is_the_frozen_one():
     assert pow(PK.g0, SKD.alpha, PK.p) == PK.g1
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("case", V["enc"], ids=lambda c: f"{c['x']}-θ{c['theta']}")
-def test_encoding_enc_and_hash_inputs(case):
+def test_encoding_enc_and_hash_inputs(case, impl):
     m = int(case["m"], 16)
     assert encoder.ecd(case["x"], Fraction(V["gamma_xi"]), PK.p)[case["theta"] - 1] == m
     want = ct(case["enc"])
     omega = int(case["omega"], 16)
     assert textbook.enc(PK, m, omega) == want
-    fast = FastKHE(PK, skd=SKD)
+    fast = impl(PK, skd=SKD)
     assert tuple(fast.enc(m, fast.randomizer_from_omega(omega))) == tuple(want)
     # Γ and f: SHA-256 over the domain prefix and fixed-width big-endian elements x0‖x1‖ε‖π̂ (Γ, then mod q), z (f)
     gamma_input = bytes.fromhex(case["gamma_input"])
@@ -52,18 +58,19 @@ def test_encoding_enc_and_hash_inputs(case):
     assert textbook.dec(PK, SKD, want) == m and fast.dec_many([want]) == [m]
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("case", V["eval"], ids=lambda c: f"{c['left']}x{c['right']}")
-def test_eval_and_dec(case):
+def test_eval_and_dec(case, impl):
     c1, c2 = (ct(V["enc"][i]["enc"]) for i in (case["left"], case["right"]))
     omega = int(case["omega"], 16)
     want = ct(case["eval"])
     assert textbook.eval_(PK, SKH, c1, c2, omega) == want
-    fast = FastKHE(PK, skh=SKH)
+    fast = impl(PK, skh=SKH)
     got = fast.eval_prepared(fast.prepare(fast.verify(c1), fast.randomizer_from_omega(omega)), fast.verify(c2))
     assert tuple(got) == tuple(want)
     m = int(case["dec"], 16)
     assert m == int(V["enc"][case["left"]]["m"], 16) * int(V["enc"][case["right"]]["m"], 16) % PK.p
-    assert textbook.dec(PK, SKD, want) == m and FastKHE(PK, skd=SKD).dec_many([want]) == [m]
+    assert textbook.dec(PK, SKD, want) == m and impl(PK, skd=SKD).dec_many([want]) == [m]
 
 
 def test_the_protocol_docstrings_example_exchange():

@@ -6,32 +6,45 @@ For the paper's 6×7 Φ, one trial times, for each implementation:
     eval_ms   Eval of all 42 products Φ_ij ξ_j, both θ (84 Eval, including input verification)
     dec_ms    Dec+ of all 42 products (84 Dec, then the sums)
     total_ms  enc + eval + dec
-    offline_ms (optimized only) the randomizers and Φ-side products prepared for the next period:
+    offline_ms (optimised only) the randomizers and Φ-side products prepared for the next period:
               work moved out of the critical path, which must still fit in the period.
 
 Implementations, measured side by side in the same process and the same trial loop:
 
     textbook        khe_textbook on plain Python ints: the oracle, exactly the paper's algorithms
     textbook_gmpy2  the same code on gmpy2.mpz numbers: isolates the arithmetic library's share
-    optimized       khe_fast through PlantCrypto / ControllerEngine: what the loop runs
-    optimized_no_alpha  the same, with a decryption key lacking α (a key file from before α was
-                    kept): Dec by the paper's six exponentiations, so dec_ms of the two shows
-                    what α saves
+    optimized       PlantCrypto / ControllerEngine with the kernel in use (`kernel`): what the loop runs
+    optimized_gmpy2 the same engines on the pure gmpy2 path (khe.fast), the compiled kernel's fall-back
+    optimized_no_alpha  the pure path with a decryption key lacking α (a key file from before α
+                    was kept): Dec by the paper's six exponentiations
 
-Ratios are of medians within one run (the machine is shared; compare ratios, not absolutes).
+Per side, for `optimized` (and `optimized_gmpy2`): ``plant.{online_ms, offline_ms, floor_ms}``
+(online = Enc + Dec+, offline = Enc's randomizers) and ``controller.{…}`` (online = verification
++ Eval, offline = Eval's randomizers and Φ-side products).  The floor is a fixed yardstick:
+FLOOR_EXPS exponentiations per period × ``exp_us``, one full-length variable-base exponentiation
+at this key length, batched as the optimised path batches (gmpy2.powmod_base_list over 84
+bases), timed in the same trials.  Cleverness (fixed-base tables) can go below it.
+
+Every trial's Dec+ result is compared with the textbook oracle's for the same ξ; a benchmark of a
+wrong answer raises.  The oracle is slow, so it is timed on ``oracle_trials`` trials only (spread
+evenly); its results for the 7 distinct ξ of the trial loop are computed once and checked against
+every trial.  Ratios are of medians within one run (the machine is shared; compare ratios).
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import secrets
 import statistics
 import sys
 import time
 
+import gmpy2
 from gmpy2 import mpz
 
 from khe_stage.daemon.encrypted import engines
 from khe_stage.daemon.encrypted import matrix as ep
+from khe_stage.daemon.khe import kernel
 from khe_stage.daemon.khe import textbook as khe_textbook
 from khe_stage.daemon.control.design import PAPER_PHI
 from khe_stage.daemon.errors import UserError
@@ -39,6 +52,15 @@ from khe_stage.daemon.khe.types import DecryptionKey, PublicKey
 
 GAMMA_PHI, GAMMA_XI = 10**15, 10**16
 PHASES = ("enc_ms", "eval_ms", "dec_ms", "total_ms")
+PAPER_TOTAL_120_MS = 6.806  # the paper's measured total at 120 bits (its Fig. "Computation time")
+M, N = len(PAPER_PHI), len(PAPER_PHI[0])
+N_ENC, N_PRODUCTS = 2 * N, 2 * M * N  # 14 Enc, 84 Eval and 84 Dec per period
+# The yardstick's exponentiation counts per period (each input verified once, Dec with α):
+#   plant      4 per Dec (DH check, π̂, tag, π^−1) + 7 per Enc (6 randomizer powers, 1 tag power)
+#   controller 5 per verified input (4 for the tag bases, 1 tag power) + 7 per Eval (6 + 1)
+FLOOR_EXPS = {"plant": 4 * N_PRODUCTS + 7 * N_ENC, "controller": 5 * N_ENC + 7 * N_PRODUCTS}
+FLOOR_TEXT = (f"floor = exps × exp_us, plant {FLOOR_EXPS['plant']} = {N_PRODUCTS} Dec × 4 + {N_ENC} Enc × 7, "
+              f"controller {FLOOR_EXPS['controller']} = {N_ENC} verifications × 5 + {N_PRODUCTS} Eval × 7")
 
 
 def _xi_for_trial(k: int) -> list[float]:
@@ -75,9 +97,20 @@ def _optimized_trial(plant: engines.PlantCrypto, engine: engines.ControllerEngin
     res = plant.dec_plus(rows)
     t3 = time.perf_counter()
     plant.refill()
-    engine.refill()
     t4 = time.perf_counter()
-    return {"enc_ms": t1 - t0, "eval_ms": t2 - t1, "dec_ms": t3 - t2, "offline_ms": t4 - t3}, res
+    engine.refill()
+    t5 = time.perf_counter()
+    return {"enc_ms": t1 - t0, "eval_ms": t2 - t1, "dec_ms": t3 - t2, "offline_ms": t5 - t3,
+            "plant_online_ms": (t1 - t0) + (t3 - t2), "plant_offline_ms": t4 - t3,
+            "controller_online_ms": t2 - t1, "controller_offline_ms": t5 - t4}, res
+
+
+def _exp_trial(xs, q, p) -> float:
+    """Seconds per exponentiation: len(xs) bases, one full-length exponent, batched."""
+    e = mpz(secrets.randbelow(int(q) - 1) + 1)
+    t0 = time.perf_counter()
+    gmpy2.powmod_base_list(xs, e, p)
+    return (time.perf_counter() - t0) / len(xs)
 
 
 def _stats(samples: list[float]) -> dict:
@@ -102,45 +135,72 @@ def gains_for(q: int) -> tuple[int, int]:
     raise ep.OverflowRisk(f"no quantization gain fits a {q.bit_length() + 1}-bit key")
 
 
-def bench_bits(bits: int, trials: int, progress=None) -> dict:
-    """One key length: every implementation, `trials` trials each, interleaved."""
+def bench_bits(bits: int, trials: int, progress=None, oracle_trials: int | None = None) -> dict:
+    """One key length: every implementation, interleaved trial by trial; the oracle on
+    ``oracle_trials`` of them (default: all)."""
+    oracle_trials = trials if oracle_trials is None else max(1, min(trials, oracle_trials))
     pk, skd, skh = khe_textbook.gen(bits)
     gamma_phi, gamma_xi = gains_for(pk.q)
     enc_phi = ep.encrypt_matrix(pk, PAPER_PHI, gamma_phi)
     pkm, skdm, skhm = _as_mpz(pk, skd)
     enc_phi_m = [[tuple(type(c)(*(mpz(v) for v in c[:4]), c[4]) for c in pair) for pair in row] for row in enc_phi.cts]
-    plant = engines.PlantCrypto(pk, skd, gamma_phi, gamma_xi, 7)
-    plant_no_alpha = engines.PlantCrypto(pk, dataclasses.replace(skd, alpha=None), gamma_phi, gamma_xi, 7)
-    engine = engines.ControllerEngine(pk, skh, enc_phi)
-    for p in (plant, plant_no_alpha, engine):
-        p.refill()
     gamma_psi = gamma_phi * gamma_xi
-    names = ("textbook", "textbook_gmpy2", "optimized", "optimized_no_alpha")
-    samples = {name: {k: [] for k in PHASES + ("offline_ms",)} for name in names}
+    sides = {
+        "optimized": (engines.PlantCrypto(pk, skd, gamma_phi, gamma_xi, N), engines.ControllerEngine(pk, skh, enc_phi)),
+        "optimized_gmpy2": (engines.PlantCrypto(pk, skd, gamma_phi, gamma_xi, N, pure=True),
+                            engines.ControllerEngine(pk, skh, enc_phi, pure=True)),
+        "optimized_no_alpha": (engines.PlantCrypto(pk, dataclasses.replace(skd, alpha=None), gamma_phi, gamma_xi, N, pure=True),
+                               engines.ControllerEngine(pk, skh, enc_phi, pure=True)),
+    }
+    for plant, engine in sides.values():
+        plant.refill()
+        engine.refill()
+    # The oracle's answer for each distinct ξ of the trial loop, once (checked against every trial).
+    oracle = {k: ep.dec_plus_textbook(pk, skd, ep.eval_product_textbook(
+        pk, skh, enc_phi.cts, [tuple(khe_textbook.enc(pk, m) for m in pair) for pair in ep.encode_vector(_xi_for_trial(k), gamma_xi, pk.p)]),
+        gamma_psi).values for k in range(7)}
+    exp_bases = [mpz(pow(pk.g0, secrets.randbelow(pk.q - 1) + 1, pk.p)) for _ in range(N_PRODUCTS)]
+    oracle_every = trials / oracle_trials
+    names = ("textbook", "textbook_gmpy2") + tuple(sides)
+    samples = {name: {} for name in names}
+    exp_s = []
+    next_oracle = 0.0
     for k in range(trials):
         xi = _xi_for_trial(k)
-        runs = {
-            "textbook": _textbook_trial(pk, skd, skh, enc_phi.cts, xi, gamma_xi, gamma_psi),
-            "textbook_gmpy2": _textbook_trial(pkm, skdm, skhm, enc_phi_m, xi, gamma_xi, gamma_psi),
-            "optimized": _optimized_trial(plant, engine, xi),
-            "optimized_no_alpha": _optimized_trial(plant_no_alpha, engine, xi),
-        }
-        ref = runs["textbook"][1].values
+        runs = {name: _optimized_trial(plant, engine, xi) for name, (plant, engine) in sides.items()}
+        if k >= next_oracle:
+            next_oracle += oracle_every
+            runs["textbook"] = _textbook_trial(pk, skd, skh, enc_phi.cts, xi, gamma_xi, gamma_psi)
+            runs["textbook_gmpy2"] = _textbook_trial(pkm, skdm, skhm, enc_phi_m, xi, gamma_xi, gamma_psi)
+        exp_s.append(_exp_trial(exp_bases, pkm.q, pkm.p))
         for name, (t, res) in runs.items():
-            if res.values != ref or res.bottoms:  # a benchmark of a wrong answer is worthless
+            if res.values != oracle[k % 7] or res.bottoms:  # a benchmark of a wrong answer is worthless
                 raise AssertionError(f"{name} disagrees with the textbook oracle at {bits} bits")
             t["total_ms"] = t["enc_ms"] + t["eval_ms"] + t["dec_ms"]
             for key, v in t.items():
-                samples[name][key].append(v)
+                samples[name].setdefault(key, []).append(v)
         if progress and (k + 1) % max(1, trials // 10) == 0:
             progress(f"  {bits} bits: {k + 1}/{trials} trials")
-    out = {"bits": bits, "trials": trials, "gamma_phi": gamma_phi, "gamma_xi": gamma_xi}
+    exp_us = 1e6 * statistics.median(exp_s)
+    out = {"bits": bits, "trials": trials, "oracle_trials": len(samples["textbook"]["total_ms"]),
+           "gamma_phi": gamma_phi, "gamma_xi": gamma_xi, "kernel": kernel.name(),
+           "exp_us": exp_us, "floor_exps": dict(FLOOR_EXPS), "floor": FLOOR_TEXT}
     for name, s in samples.items():
-        out[name] = {key: _stats(v) for key, v in s.items() if v}
+        out[name] = {key: _stats(v) for key, v in s.items() if not key.startswith(("plant_", "controller_"))}
+        if name.startswith("optimized"):
+            for side in ("plant", "controller"):
+                floor_ms = FLOOR_EXPS[side] * exp_us / 1e3
+                online = _stats(s[f"{side}_online_ms"])
+                offline = _stats(s[f"{side}_offline_ms"])
+                per_period = statistics.median(a + b for a, b in zip(s[f"{side}_online_ms"], s[f"{side}_offline_ms"])) * 1e3
+                out[name][side] = {"online_ms": online, "offline_ms": offline, "floor_ms": floor_ms,
+                                   "per_period_ms": per_period, "per_period_over_floor": per_period / floor_ms}
     t, o = out["textbook"]["total_ms"]["median"], out["optimized"]["total_ms"]["median"]
     out["speedup_total_vs_textbook"] = t / o
     out["speedup_total_vs_textbook_gmpy2"] = out["textbook_gmpy2"]["total_ms"]["median"] / o
-    out["speedup_dec_alpha"] = out["optimized_no_alpha"]["dec_ms"]["median"] / out["optimized"]["dec_ms"]["median"]
+    out["speedup_kernel_vs_gmpy2"] = {
+        side: out["optimized_gmpy2"][side]["per_period_ms"] / out["optimized"][side]["per_period_ms"] for side in ("plant", "controller")}
+    out["speedup_dec_alpha"] = out["optimized_no_alpha"]["dec_ms"]["median"] / out["optimized_gmpy2"]["dec_ms"]["median"]
     return out
 
 
@@ -155,6 +215,7 @@ def parse_bits(spec: str) -> list[int]:
 
 
 def plot(results: list[dict], path: str) -> None:
+    """Per operation: textbook, optimised (online + its offline share) and the floor, against ℓ."""
     try:
         import matplotlib
     except ImportError:
@@ -163,30 +224,50 @@ def plot(results: list[dict], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(9, 7))
-    titles = {"enc_ms": "(a) Enc", "eval_ms": "(b) Eval", "dec_ms": "(c) Dec+", "total_ms": "(d) Total time"}
+    fig, axes = plt.subplots(2, 2, figsize=(10, 8))
+    titles = {"enc_ms": "(a) Enc (14 per period)", "eval_ms": "(b) Eval (84, with verification)",
+              "dec_ms": "(c) Dec+ (84 Dec, then sums)", "total_ms": "(d) Total per period"}
     bits = [r["bits"] for r in results]
+    # Optimised: each operation with the offline work that belongs to it (Enc's randomizers, Eval's
+    # randomizers and Φ-side products), so that the bars compare whole costs.
+    offline_of = {"enc_ms": ("plant",), "eval_ms": ("controller",), "dec_ms": (), "total_ms": ("plant", "controller")}
+    floor_exps = {"enc_ms": 7 * N_ENC, "eval_ms": FLOOR_EXPS["controller"], "dec_ms": 4 * N_PRODUCTS,
+                  "total_ms": FLOOR_EXPS["plant"] + FLOOR_EXPS["controller"]}
     for ax, key in zip(axes.flat, PHASES):
-        for name, colour in (("textbook", "tab:blue"), ("textbook_gmpy2", "tab:green"), ("optimized", "tab:red")):
-            med = [r[name][key]["median"] for r in results]
-            lo = [r[name][key]["median"] - r[name][key]["min"] for r in results]
-            hi = [r[name][key]["max"] - r[name][key]["median"] for r in results]
-            ax.errorbar(bits, med, yerr=[lo, hi], fmt="o-", color=colour, label=name, capsize=3, ms=4)
+        for name, colour in (("textbook", "tab:blue"), ("optimized", "tab:red"), ("optimized_gmpy2", "tab:orange")):
+            med = [r[name][key]["median"] + sum(r[name][side]["offline_ms"]["median"] for side in offline_of[key])
+                   if name != "textbook" else r[name][key]["median"] for r in results]
+            lo = [m - (r[name][key]["min"] + sum(r[name][s]["offline_ms"]["min"] for s in offline_of[key] if name != "textbook"))
+                  for m, r in zip(med, results)]
+            hi = [(r[name][key]["max"] + sum(r[name][s]["offline_ms"]["max"] for s in offline_of[key] if name != "textbook")) - m
+                  for m, r in zip(med, results)]
+            label = {"textbook": "textbook (oracle)", "optimized": f"optimised ({results[0]['kernel'].split(' (')[0]})",
+                     "optimized_gmpy2": "optimised, pure gmpy2"}[name]
+            ax.errorbar(bits, med, yerr=[[max(0, v) for v in lo], [max(0, v) for v in hi]], fmt="o-", color=colour,
+                        label=label, capsize=3, ms=4)
+        ax.plot(bits, [floor_exps[key] * r["exp_us"] / 1e3 for r in results], "k:", label=f"floor ({floor_exps[key]} exps)")
         if key == "total_ms":
             ax.axhline(10.0, color="k", ls="--", lw=1, label="T_s = 10 ms")
+            ax.plot([120], [PAPER_TOTAL_120_MS], "k*", ms=12, label=f"paper, 120 bits ({PAPER_TOTAL_120_MS} ms)")
         ax.set_title(titles[key])
         ax.set_xlabel("key length ℓ (bits of p)")
-        ax.set_ylabel("time (ms)")
+        ax.set_ylabel("time per period (ms)")
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
-    axes.flat[-1].legend(fontsize=8)
-    fig.tight_layout()
+        ax.legend(fontsize=7)
+    r0 = results[0]
+    fig.suptitle(f"Markers: medians of {r0['trials']} trials (textbook: {r0['oracle_trials']}), bars min–max. "
+                 "Optimised includes its offline work\n(randomizers and Φ-side products made in idle time for the next "
+                 "period). Floor: full-length exponentiations × measured exp time.", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     fig.savefig(path, dpi=120)
 
 
 def add_arguments(p) -> None:
     p.add_argument("--bits", default="120", help="a key length or a range start:stop:step (e.g. 40:200:20)")
     p.add_argument("--trials", type=int, default=1000)
+    p.add_argument("--oracle-trials", type=int, default=50,
+                   help="how many of the trials also time the (slow) textbook oracle (default 50)")
     p.add_argument("--json", action="store_true", help="print one JSON object (a list for a range)")
     p.add_argument("--plot", help="draw the four panels to this PNG file (needs matplotlib)")
 
@@ -194,24 +275,28 @@ def add_arguments(p) -> None:
 def main(args) -> int:
     bit_list = parse_bits(args.bits)
     progress = (lambda msg: print(msg, file=sys.stderr, flush=True)) if len(bit_list) > 1 or args.trials >= 200 else None
+    print(f"kernel: {kernel.name()}", file=sys.stderr)
     results = []
     for bits in bit_list:
         if progress:
             progress(f"key length {bits} bits ({len(results) + 1}/{len(bit_list)})")
-        results.append(bench_bits(bits, args.trials, progress))
+        results.append(bench_bits(bits, args.trials, progress, args.oracle_trials))
     if args.plot:
         plot(results, args.plot)
     if args.json:
         print(json.dumps(results[0] if len(results) == 1 else results, indent=1))
     else:
+        print(FLOOR_TEXT)
         for r in results:
+            o = r["optimized"]
+            sides = "; ".join(
+                f"{side} {o[side]['online_ms']['median']:.2f} online + {o[side]['offline_ms']['median']:.2f} offline "
+                f"= {o[side]['per_period_over_floor']:.2f}× floor {o[side]['floor_ms']:.2f}" for side in ("plant", "controller"))
             print(
-                f"{r['bits']:4d} bits  total median: textbook {r['textbook']['total_ms']['median']:.2f} ms, "
-                f"textbook_gmpy2 {r['textbook_gmpy2']['total_ms']['median']:.2f} ms, "
-                f"optimized {r['optimized']['total_ms']['median']:.2f} ms "
-                f"(+{r['optimized']['offline_ms']['median']:.2f} ms offline); "
-                f"speed-up {r['speedup_total_vs_textbook']:.1f}x / {r['speedup_total_vs_textbook_gmpy2']:.1f}x; "
-                f"Dec+ {r['optimized']['dec_ms']['median']:.2f} ms with α vs {r['optimized_no_alpha']['dec_ms']['median']:.2f} ms "
-                f"without ({r['speedup_dec_alpha']:.2f}x)"
+                f"{r['bits']:4d} bits  exp {r['exp_us']:.2f} µs; total median: textbook {r['textbook']['total_ms']['median']:.2f} ms, "
+                f"optimized {o['total_ms']['median']:.2f} ms (+{o['offline_ms']['median']:.2f} ms offline), "
+                f"pure gmpy2 {r['optimized_gmpy2']['total_ms']['median']:.2f} ms (+{r['optimized_gmpy2']['offline_ms']['median']:.2f}); "
+                f"{sides} ms; kernel vs pure per period: plant {r['speedup_kernel_vs_gmpy2']['plant']:.2f}x, "
+                f"controller {r['speedup_kernel_vs_gmpy2']['controller']:.2f}x"
             )
     return 0

@@ -2,7 +2,7 @@
 
 `ControllerEngine` (controller side: pk, sk_h and Enc(Φ̄), never sk_d) evaluates
 Enc(Ψ̄_ij^θ) = Eval(Enc(Φ̄_ij^θ), Enc(ξ̄_j^θ)); `PlantCrypto` (plant side, sk_d) encrypts ξ̄ and
-runs Dec+.  Both use `khe.fast`; `encrypted.matrix` holds the textbook oracle they are tested
+runs Dec+.  Both use `khe.kernel.make` (the compiled kernel, or `khe.fast` where it is not built); `encrypted.matrix` holds the textbook oracle they are tested
 against (tests/test_encrypted_product.py).
 """
 from __future__ import annotations
@@ -11,7 +11,8 @@ from typing import Sequence
 
 from khe_stage.daemon.encrypted import encoder
 from khe_stage.daemon.encrypted.matrix import DecPlusResult, EncryptedMatrix, _sum_row
-from khe_stage.daemon.khe.fast import FastKHE, Prepared
+from khe_stage.daemon.khe import kernel
+from khe_stage.daemon.khe.fast import Prepared
 from khe_stage.daemon.khe.types import BOTTOM, HomomorphicKey, DecryptionKey, PublicKey
 
 
@@ -25,10 +26,10 @@ class ControllerEngine:
     `refill()` in idle time.
     """
 
-    def __init__(self, pk: PublicKey, skh: HomomorphicKey, enc_phi: EncryptedMatrix):
+    def __init__(self, pk: PublicKey, skh: HomomorphicKey, enc_phi: EncryptedMatrix, pure: bool | None = None):
         if enc_phi.fingerprint != pk.fingerprint():
             raise ValueError("Enc(Φ̄) was made under another key set")
-        self.khe = FastKHE(pk, skh=skh)
+        self.khe = kernel.make(pk, skh=skh, pure=pure)
         self.phi = enc_phi.cts  # mutable on purpose: the attack test interface writes here
         self.m, self.n = enc_phi.shape
         self._verified = [[[None, None] for _ in range(self.n)] for _ in range(self.m)]
@@ -113,9 +114,9 @@ class ControllerEngine:
 class PlantCrypto:
     """Enc(ξ̄) and Dec+ for the plant, with Enc's randomizers precomputed in idle time."""
 
-    def __init__(self, pk: PublicKey, skd: DecryptionKey, gamma_phi, gamma_xi, n_xi: int):
+    def __init__(self, pk: PublicKey, skd: DecryptionKey, gamma_phi, gamma_xi, n_xi: int, pure: bool | None = None):
         self.pk = pk
-        self.khe = FastKHE(pk, skd=skd)
+        self.khe = kernel.make(pk, skd=skd, pure=pure)
         self.gamma_xi = encoder.as_gain(gamma_xi)
         self.gamma_psi = encoder.as_gain(gamma_phi) * self.gamma_xi
         self.n_xi = n_xi

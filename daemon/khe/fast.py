@@ -43,7 +43,10 @@ _sha256 = __import__("hashlib").sha256
 
 
 class Randomizer(NamedTuple):
-    """(g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω, s̃1^ω) for one fresh ω; used once, never reused."""
+    """(g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω, s̃1^ω) for one fresh ω; used once, never reused.
+
+    ``omega`` is kept by the compiled kernel (khe.kernel), whose Enc computes (s̃1^ω)^δ as
+    s̃1^(ωδ mod q) from a fixed-base table; it stays in the process that drew it."""
 
     r0: mpz
     r1: mpz
@@ -51,6 +54,7 @@ class Randomizer(NamedTuple):
     rs_hat: mpz
     rt0: mpz
     rt1: mpz
+    omega: int | None = None
 
 
 class Verified(NamedTuple):

@@ -1,0 +1,732 @@
+/* The compiled arithmetic kernel of khe.kernel: the per-ciphertext loops of khe.fast, in C on GMP.
+ *
+ * It computes exactly what khe/fast.py computes (tests/test_kernel.py proves both equal to the
+ * textbook oracle), with three changes of *where*, never of *what*:
+ *   - numbers live in GMP's mpz_t for a whole batch, and the GIL is released while it runs;
+ *   - SHA-256 (for Γ and f) runs here, on the same fixed-width big-endian bytes;
+ *   - the six public bases g0, g1, s, ŝ, s̃0, s̃1 have fixed-base tables, so g^ω costs about
+ *     ⌈|q|/w⌉ multiplications instead of a full exponentiation.
+ *
+ * Numbers cross the boundary as Python ints (never as gmpy2 objects: gmpy2's wheels carry their
+ * own GMP, and two GMPs must never share one number).  This file links the system's libgmp.
+ *
+ * Every input a caller gives may come from an adversary: a wrong type, a negative or too-wide
+ * integer, a short η are answered with ⊥ (None), never with an exception or a crash.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <gmp.h>
+#include <stdint.h>
+#include <string.h>
+
+/* ---- SHA-256 (FIPS 180-4), written for this kernel and tested against hashlib ---------------- */
+typedef struct {
+    uint32_t h[8];
+    uint64_t length; /* bytes hashed so far */
+    unsigned char block[64];
+    size_t used;
+} sha256_ctx;
+
+static const uint32_t K256[64] = {
+    0x428a2f98, 0x71374491, 0xb5c0fbcf, 0xe9b5dba5, 0x3956c25b, 0x59f111f1, 0x923f82a4, 0xab1c5ed5,
+    0xd807aa98, 0x12835b01, 0x243185be, 0x550c7dc3, 0x72be5d74, 0x80deb1fe, 0x9bdc06a7, 0xc19bf174,
+    0xe49b69c1, 0xefbe4786, 0x0fc19dc6, 0x240ca1cc, 0x2de92c6f, 0x4a7484aa, 0x5cb0a9dc, 0x76f988da,
+    0x983e5152, 0xa831c66d, 0xb00327c8, 0xbf597fc7, 0xc6e00bf3, 0xd5a79147, 0x06ca6351, 0x14292967,
+    0x27b70a85, 0x2e1b2138, 0x4d2c6dfc, 0x53380d13, 0x650a7354, 0x766a0abb, 0x81c2c92e, 0x92722c85,
+    0xa2bfe8a1, 0xa81a664b, 0xc24b8b70, 0xc76c51a3, 0xd192e819, 0xd6990624, 0xf40e3585, 0x106aa070,
+    0x19a4c116, 0x1e376c08, 0x2748774c, 0x34b0bcb5, 0x391c0cb3, 0x4ed8aa4a, 0x5b9cca4f, 0x682e6ff3,
+    0x748f82ee, 0x78a5636f, 0x84c87814, 0x8cc70208, 0x90befffa, 0xa4506ceb, 0xbef9a3f7, 0xc67178f2,
+};
+
+#define ROTR(x, n) (((x) >> (n)) | ((x) << (32 - (n))))
+
+static void sha256_block(uint32_t h[8], const unsigned char *b) {
+    uint32_t w[64];
+    for (int t = 0; t < 16; t++)
+        w[t] = (uint32_t)b[4 * t] << 24 | (uint32_t)b[4 * t + 1] << 16 | (uint32_t)b[4 * t + 2] << 8 | b[4 * t + 3];
+    for (int t = 16; t < 64; t++) {
+        uint32_t s0 = ROTR(w[t - 15], 7) ^ ROTR(w[t - 15], 18) ^ (w[t - 15] >> 3);
+        uint32_t s1 = ROTR(w[t - 2], 17) ^ ROTR(w[t - 2], 19) ^ (w[t - 2] >> 10);
+        w[t] = w[t - 16] + s0 + w[t - 7] + s1;
+    }
+    uint32_t a = h[0], bb = h[1], c = h[2], d = h[3], e = h[4], f = h[5], g = h[6], hh = h[7];
+    for (int t = 0; t < 64; t++) {
+        uint32_t t1 = hh + (ROTR(e, 6) ^ ROTR(e, 11) ^ ROTR(e, 25)) + ((e & f) ^ (~e & g)) + K256[t] + w[t];
+        uint32_t t2 = (ROTR(a, 2) ^ ROTR(a, 13) ^ ROTR(a, 22)) + ((a & bb) ^ (a & c) ^ (bb & c));
+        hh = g; g = f; f = e; e = d + t1; d = c; c = bb; bb = a; a = t1 + t2;
+    }
+    h[0] += a; h[1] += bb; h[2] += c; h[3] += d; h[4] += e; h[5] += f; h[6] += g; h[7] += hh;
+}
+
+static void sha256_init(sha256_ctx *s) {
+    static const uint32_t iv[8] = {0x6a09e667, 0xbb67ae85, 0x3c6ef372, 0xa54ff53a,
+                                   0x510e527f, 0x9b05688c, 0x1f83d9ab, 0x5be0cd19};
+    memcpy(s->h, iv, sizeof iv);
+    s->length = 0;
+    s->used = 0;
+}
+
+static void sha256_update(sha256_ctx *s, const unsigned char *data, size_t n) {
+    s->length += n;
+    while (n > 0) {
+        size_t take = 64 - s->used < n ? 64 - s->used : n;
+        memcpy(s->block + s->used, data, take);
+        s->used += take; data += take; n -= take;
+        if (s->used == 64) { sha256_block(s->h, s->block); s->used = 0; }
+    }
+}
+
+static void sha256_final(sha256_ctx *s, unsigned char out[32]) {
+    uint64_t bits = s->length * 8;
+    unsigned char pad = 0x80, zero = 0, len[8];
+    sha256_update(s, &pad, 1);
+    while (s->used != 56) sha256_update(s, &zero, 1);
+    for (int i = 0; i < 8; i++) len[i] = (unsigned char)(bits >> (56 - 8 * i));
+    sha256_update(s, len, 8);
+    for (int i = 0; i < 8; i++) {
+        out[4 * i] = (unsigned char)(s->h[i] >> 24); out[4 * i + 1] = (unsigned char)(s->h[i] >> 16);
+        out[4 * i + 2] = (unsigned char)(s->h[i] >> 8); out[4 * i + 3] = (unsigned char)s->h[i];
+    }
+}
+
+/* ---- Python int <-> mpz_t, through fixed-width big-endian bytes ------------------------------- */
+/* 1: converted; 0: not a non-negative integer of at most `width` bytes (the caller answers ⊥). */
+static int mpz_from_py(mpz_t out, PyObject *o, unsigned char *buf, size_t width) {
+    if (PyBool_Check(o)) return 0; /* the oracle refuses bools as group elements */
+    PyObject *v = PyNumber_Index(o);
+    if (v == NULL) { PyErr_Clear(); return 0; }
+#if PY_VERSION_HEX >= 0x030D0000
+    Py_ssize_t need = PyLong_AsNativeBytes(v, buf, (Py_ssize_t)width,
+                                           Py_ASNATIVEBYTES_BIG_ENDIAN | Py_ASNATIVEBYTES_UNSIGNED_BUFFER |
+                                           Py_ASNATIVEBYTES_REJECT_NEGATIVE);
+    Py_DECREF(v);
+    if (need < 0) { PyErr_Clear(); return 0; }
+    if ((size_t)need > width) return 0;
+#else
+    int r = _PyLong_AsByteArray((PyLongObject *)v, buf, width, 0, 0);
+    Py_DECREF(v);
+    if (r < 0) { PyErr_Clear(); return 0; }
+#endif
+    mpz_import(out, width, 1, 1, 1, 0, buf);
+    return 1;
+}
+
+static void mpz_to_bytes(unsigned char *buf, const mpz_t x, size_t width) {
+    size_t n = (mpz_sizeinbase(x, 2) + 7) / 8;
+    if (mpz_sgn(x) == 0) n = 0;
+    memset(buf, 0, width - n);
+    if (n) mpz_export(buf + (width - n), NULL, 1, 1, 1, 0, x);
+}
+
+static PyObject *py_from_mpz(const mpz_t x, unsigned char *buf, size_t width) {
+    mpz_to_bytes(buf, x, width);
+#if PY_VERSION_HEX >= 0x030D0000
+    return PyLong_FromUnsignedNativeBytes(buf, (Py_ssize_t)width, Py_ASNATIVEBYTES_BIG_ENDIAN);
+#else
+    return _PyLong_FromByteArray(buf, width, 0, 0);
+#endif
+}
+
+/* ---- the group: p, q, widths, the hash domains and the fixed-base tables ------------------- */
+#define NBASES 6
+
+typedef struct {
+    int rows, window;  /* table[r][d-1] = g^(d · 2^(w·r)), d = 1 … 2^w − 1 */
+    mpz_t *entries;    /* rows × (2^w − 1) */
+} FixedBase;
+
+typedef struct {
+    PyObject_HEAD
+    mpz_t p, q;
+    size_t width;
+    unsigned char *gamma_domain, *f_domain;
+    size_t gamma_len, f_len;
+    int have_bases, have_numbers;
+    FixedBase fb[NBASES];
+} Group;
+
+typedef struct { /* scratch of one call: never shared between threads */
+    mpz_t a, b, c, t;
+    unsigned char *buf;
+} Scratch;
+
+static int scratch_init(Scratch *s, Group *g) {
+    s->buf = PyMem_Malloc(4 * g->width + 64 + g->gamma_len + g->f_len);
+    if (!s->buf) { PyErr_NoMemory(); return 0; }
+    mpz_inits(s->a, s->b, s->c, s->t, NULL);
+    return 1;
+}
+
+static void scratch_free(Scratch *s) {
+    mpz_clears(s->a, s->b, s->c, s->t, NULL);
+    PyMem_Free(s->buf);
+}
+
+static void fixed_base_free(FixedBase *f) {
+    if (!f->entries) return;
+    int per = (1 << f->window) - 1;
+    for (int i = 0; i < f->rows * per; i++) mpz_clear(f->entries[i]);
+    PyMem_Free(f->entries);
+    f->entries = NULL;
+}
+
+static int fixed_base_build(Group *g, FixedBase *f, const mpz_t base, int window) {
+    int per = (1 << window) - 1;
+    f->window = window;
+    f->rows = (int)((mpz_sizeinbase(g->q, 2) + window - 1) / window);
+    f->entries = PyMem_Malloc(sizeof(mpz_t) * (size_t)f->rows * per);
+    if (!f->entries) { PyErr_NoMemory(); return 0; }
+    mpz_t row_base;
+    mpz_init_set(row_base, base);
+    for (int r = 0; r < f->rows; r++) {
+        mpz_t *row = f->entries + (size_t)r * per;
+        mpz_init_set(row[0], row_base);
+        for (int d = 1; d < per; d++) {
+            mpz_init(row[d]);
+            mpz_mul(row[d], row[d - 1], row_base);
+            mpz_mod(row[d], row[d], g->p);
+        }
+        /* next row's base: row_base^(2^w) = row[per-1] · row_base */
+        mpz_mul(row_base, row[per - 1], row_base);
+        mpz_mod(row_base, row_base, g->p);
+    }
+    mpz_clear(row_base);
+    return 1;
+}
+
+/* out = base^e for 0 ≤ e < 2^(w·rows): one table entry per non-zero w-bit digit of e. */
+static void fixed_base_pow(Group *g, const FixedBase *f, mpz_t out, const mpz_t e) {
+    int per = (1 << f->window) - 1, w = f->window;
+    size_t nlimbs = mpz_size(e);
+    mpz_set_ui(out, 1);
+    for (int r = 0; r < f->rows; r++) {
+        /* the w bits of e from bit r·w on, read from its limbs (a digit may straddle two) */
+        size_t bit = (size_t)r * w, limb = bit / GMP_NUMB_BITS, shift = bit % GMP_NUMB_BITS;
+        if (limb >= nlimbs) break;
+        mp_limb_t d = mpz_getlimbn(e, (mp_size_t)limb) >> shift;
+        if (shift + w > GMP_NUMB_BITS && limb + 1 < nlimbs)
+            d |= mpz_getlimbn(e, (mp_size_t)limb + 1) << (GMP_NUMB_BITS - shift);
+        d &= (mp_limb_t)per;
+        if (d) {
+            mpz_mul(out, out, f->entries[(size_t)r * per + d - 1]);
+            mpz_mod(out, out, g->p);
+        }
+    }
+}
+
+/* δ = Γ(x0, x1, ε, π̂) mod q, into out. */
+static void gamma_hash(Group *g, Scratch *s, mpz_t out, const mpz_t x0, const mpz_t x1, const mpz_t eps, const mpz_t ph) {
+    size_t w = g->width;
+    unsigned char *b = s->buf, digest[32];
+    memcpy(b, g->gamma_domain, g->gamma_len);
+    mpz_to_bytes(b + g->gamma_len, x0, w);
+    mpz_to_bytes(b + g->gamma_len + w, x1, w);
+    mpz_to_bytes(b + g->gamma_len + 2 * w, eps, w);
+    mpz_to_bytes(b + g->gamma_len + 3 * w, ph, w);
+    sha256_ctx c;
+    sha256_init(&c);
+    sha256_update(&c, b, g->gamma_len + 4 * w);
+    sha256_final(&c, digest);
+    mpz_import(out, 32, 1, 1, 1, 0, digest);
+    mpz_mod(out, out, g->q);
+}
+
+/* η = f(z) into out[32]. */
+static void f_hash(Group *g, Scratch *s, unsigned char out[32], const mpz_t z) {
+    unsigned char *b = s->buf;
+    memcpy(b, g->f_domain, g->f_len);
+    mpz_to_bytes(b + g->f_len, z, g->width);
+    sha256_ctx c;
+    sha256_init(&c);
+    sha256_update(&c, b, g->f_len + g->width);
+    sha256_final(&c, out);
+}
+
+static int equal32(const unsigned char *a, const unsigned char *b) { /* constant time, like hmac.compare_digest */
+    unsigned char d = 0;
+    for (int i = 0; i < 32; i++) d |= a[i] ^ b[i];
+    return d == 0;
+}
+
+static int in_range(Group *g, const mpz_t x) { return mpz_cmp_ui(x, 1) >= 0 && mpz_cmp(x, g->p) < 0; }
+static int in_group(Group *g, const mpz_t x) { return in_range(g, x) && mpz_legendre(x, g->p) == 1; }
+
+/* ---- a batch of ciphertexts, parsed once ---------------------------------------------------- */
+typedef struct {
+    Py_ssize_t n;
+    mpz_t *x; /* 4 per ciphertext: x0, x1, ε, π̂ */
+    unsigned char *eta; /* 32 per ciphertext */
+    char *ok;  /* 1: parsed (four non-negative ints of at most `width` bytes and a 32-byte η) */
+} Batch;
+
+static void batch_free(Batch *b) {
+    if (b->x) { for (Py_ssize_t i = 0; i < 4 * b->n; i++) mpz_clear(b->x[i]); PyMem_Free(b->x); }
+    PyMem_Free(b->eta);
+    PyMem_Free(b->ok);
+}
+
+static int batch_parse(Group *g, Batch *b, PyObject *seq, unsigned char *buf) {
+    PyObject *fast = PySequence_Fast(seq, "ciphertexts must be a sequence");
+    if (!fast) return 0;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fast);
+    b->x = PyMem_Malloc(sizeof(mpz_t) * 4 * (n ? n : 1));
+    b->eta = PyMem_Malloc(32 * (n ? n : 1));
+    b->ok = PyMem_Calloc(n ? n : 1, 1);
+    if (!b->x || !b->eta || !b->ok) {
+        PyMem_Free(b->x); PyMem_Free(b->eta); PyMem_Free(b->ok);
+        b->x = NULL; b->eta = NULL; b->ok = NULL;
+        Py_DECREF(fast); PyErr_NoMemory(); return 0;
+    }
+    b->n = n;
+    for (Py_ssize_t i = 0; i < 4 * n; i++) mpz_init(b->x[i]);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *item = PySequence_Fast_GET_ITEM(fast, i), *c;
+        /* any 5-element iterable unpacks in the oracle (x0, x1, ε, π̂, η = c); anything else is ⊥ */
+        if (PyTuple_Check(item)) { c = Py_NewRef(item); }
+        else if (item == Py_None || !(c = PySequence_Tuple(item))) { PyErr_Clear(); continue; }
+        if (PyTuple_GET_SIZE(c) != 5) { Py_DECREF(c); continue; }
+        PyObject *eta = PyTuple_GET_ITEM(c, 4);
+        const char *e = NULL;
+        if (PyBytes_Check(eta) && PyBytes_GET_SIZE(eta) == 32) e = PyBytes_AS_STRING(eta);
+        else if (PyByteArray_Check(eta) && PyByteArray_GET_SIZE(eta) == 32) e = PyByteArray_AS_STRING(eta);
+        int good = e != NULL;
+        for (int k = 0; k < 4 && good; k++) good = mpz_from_py(b->x[4 * i + k], PyTuple_GET_ITEM(c, k), buf, g->width);
+        if (good) { memcpy(b->eta + 32 * i, e, 32); b->ok[i] = 1; }
+        Py_DECREF(c);
+    }
+    Py_DECREF(fast);
+    return 1;
+}
+
+/* ---- methods --------------------------------------------------------------------------------- */
+static int get_mpz_arg(Group *g, mpz_t out, PyObject *o, unsigned char *buf, const char *what) {
+    if (!mpz_from_py(out, o, buf, g->width)) {
+        PyErr_Format(PyExc_ValueError, "%s must be a non-negative integer below 2^(8·width)", what);
+        return 0;
+    }
+    return 1;
+}
+
+static PyObject *Group_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
+    Group *g = (Group *)type->tp_alloc(type, 0); /* zeroed: no tables, no domains yet */
+    if (!g) return NULL;
+    mpz_inits(g->p, g->q, NULL);
+    g->have_numbers = 1;
+    return (PyObject *)g;
+}
+
+static void Group_dealloc(Group *g) {
+    for (int i = 0; i < NBASES; i++) fixed_base_free(&g->fb[i]);
+    if (g->have_numbers) mpz_clears(g->p, g->q, NULL);
+    PyMem_Free(g->gamma_domain);
+    PyMem_Free(g->f_domain);
+    Py_TYPE(g)->tp_free((PyObject *)g);
+}
+
+static int Group_init(Group *g, PyObject *args, PyObject *kw) {
+    static char *names[] = {"p", "bases", "gamma_domain", "f_domain", "window", NULL};
+    PyObject *p, *bases;
+    Py_buffer gd, fd;
+    int window = 8;
+    if (!PyArg_ParseTupleAndKeywords(args, kw, "OOy*y*|i", names, &p, &bases, &gd, &fd, &window)) return -1;
+    int ok = 0;
+    if (g->width) { PyErr_SetString(PyExc_RuntimeError, "a Group is initialised once"); goto done; }
+    if (window < 1 || window > 12) { PyErr_SetString(PyExc_ValueError, "window must be 1 … 12 bits"); goto done; }
+    PyObject *pl = PyNumber_Index(p);
+    if (!pl) goto done;
+    PyObject *bits = PyObject_CallMethod(pl, "bit_length", NULL);
+    long nbits = bits ? PyLong_AsLong(bits) : -1;
+    Py_XDECREF(bits);
+    if (nbits < 3) { Py_DECREF(pl); if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "p is too small"); goto done; }
+    g->width = (size_t)(nbits + 7) / 8;
+    unsigned char *buf = PyMem_Malloc(g->width);
+    if (!buf) { Py_DECREF(pl); PyErr_NoMemory(); goto done; }
+    mpz_from_py(g->p, pl, buf, g->width);
+    Py_DECREF(pl);
+    mpz_sub_ui(g->q, g->p, 1);
+    mpz_fdiv_q_2exp(g->q, g->q, 1);
+    g->gamma_len = (size_t)gd.len; g->f_len = (size_t)fd.len;
+    g->gamma_domain = PyMem_Malloc(gd.len + 1); g->f_domain = PyMem_Malloc(fd.len + 1);
+    if (!g->gamma_domain || !g->f_domain) { PyMem_Free(buf); PyErr_NoMemory(); goto done; }
+    memcpy(g->gamma_domain, gd.buf, gd.len); memcpy(g->f_domain, fd.buf, fd.len);
+    if (bases != Py_None) {
+        PyObject *fast = PySequence_Fast(bases, "bases must be a sequence of six group elements");
+        if (!fast) { PyMem_Free(buf); goto done; }
+        if (PySequence_Fast_GET_SIZE(fast) != NBASES) {
+            PyErr_SetString(PyExc_ValueError, "bases must be (g0, g1, s, ŝ, s̃0, s̃1)");
+            Py_DECREF(fast); PyMem_Free(buf); goto done;
+        }
+        mpz_t b;
+        mpz_init(b);
+        for (int i = 0; i < NBASES; i++) {
+            if (!mpz_from_py(b, PySequence_Fast_GET_ITEM(fast, i), buf, g->width) || !in_group(g, b)) {
+                PyErr_Format(PyExc_ValueError, "base %d is not an element of G", i);
+                mpz_clear(b); Py_DECREF(fast); PyMem_Free(buf); goto done;
+            }
+            if (!fixed_base_build(g, &g->fb[i], b, window)) { mpz_clear(b); Py_DECREF(fast); PyMem_Free(buf); goto done; }
+        }
+        mpz_clear(b);
+        Py_DECREF(fast);
+        g->have_bases = 1;
+    }
+    PyMem_Free(buf);
+    ok = 1;
+done:
+    PyBuffer_Release(&gd);
+    PyBuffer_Release(&fd);
+    return ok ? 0 : -1;
+}
+
+/* randomizers(omegas) -> [(g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω, s̃1^ω)] by the fixed-base tables. */
+static PyObject *Group_randomizers(Group *g, PyObject *omegas) {
+    if (!g->have_bases) { PyErr_SetString(PyExc_RuntimeError, "this group was made without its bases"); return NULL; }
+    PyObject *fast = PySequence_Fast(omegas, "omegas must be a sequence of ints");
+    if (!fast) return NULL;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fast);
+    mpz_t *w = PyMem_Malloc(sizeof(mpz_t) * (n ? n : 1)), *r = PyMem_Malloc(sizeof(mpz_t) * NBASES * (n ? n : 1));
+    unsigned char *buf = PyMem_Malloc(g->width);
+    PyObject *out = NULL;
+    if (!w || !r || !buf) { PyErr_NoMemory(); goto fail_alloc; }
+    for (Py_ssize_t i = 0; i < n; i++) mpz_init(w[i]);
+    for (Py_ssize_t i = 0; i < NBASES * n; i++) mpz_init(r[i]);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (!get_mpz_arg(g, w[i], PySequence_Fast_GET_ITEM(fast, i), buf, "ω")) goto fail;
+        mpz_mod(w[i], w[i], g->q);
+    }
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++)
+        for (int k = 0; k < NBASES; k++) fixed_base_pow(g, &g->fb[k], r[NBASES * i + k], w[i]);
+    Py_END_ALLOW_THREADS
+    out = PyList_New(n);
+    if (!out) goto fail;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *t = PyTuple_New(NBASES);
+        if (!t) { Py_CLEAR(out); goto fail; }
+        PyList_SET_ITEM(out, i, t);
+        for (int k = 0; k < NBASES; k++) {
+            PyObject *v = py_from_mpz(r[NBASES * i + k], buf, g->width);
+            if (!v) { Py_CLEAR(out); goto fail; }
+            PyTuple_SET_ITEM(t, k, v);
+        }
+    }
+fail:
+    for (Py_ssize_t i = 0; i < n; i++) mpz_clear(w[i]);
+    for (Py_ssize_t i = 0; i < NBASES * n; i++) mpz_clear(r[i]);
+fail_alloc:
+    PyMem_Free(w); PyMem_Free(r); PyMem_Free(buf);
+    Py_DECREF(fast);
+    return out;
+}
+
+/* pow_fixed(k, e) -> bases[k]^(e mod q), for tests of the tables. */
+static PyObject *Group_pow_fixed(Group *g, PyObject *args) {
+    int k;
+    PyObject *e;
+    if (!PyArg_ParseTuple(args, "iO", &k, &e)) return NULL;
+    if (!g->have_bases || k < 0 || k >= NBASES) { PyErr_SetString(PyExc_ValueError, "no such fixed base"); return NULL; }
+    Scratch s;
+    if (!scratch_init(&s, g)) return NULL;
+    PyObject *out = NULL;
+    if (get_mpz_arg(g, s.a, e, s.buf, "e")) {
+        mpz_mod(s.a, s.a, g->q);
+        fixed_base_pow(g, &g->fb[k], s.b, s.a);
+        out = py_from_mpz(s.b, s.buf, g->width);
+    }
+    scratch_free(&s);
+    return out;
+}
+
+/* enc(m, r0, r1, rs, rs_hat, rt0, omega) -> (ε, η): Enc with a precomputed randomizer.
+ * (s̃1^ω)^δ = s̃1^(ωδ mod q) in a group of order q, so the tag's one exponentiation uses the table of s̃1. */
+static PyObject *Group_enc(Group *g, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 7) { PyErr_SetString(PyExc_TypeError, "enc(m, r0, r1, rs, rs_hat, rt0, omega)"); return NULL; }
+    if (!g->have_bases) { PyErr_SetString(PyExc_RuntimeError, "this group was made without its bases"); return NULL; }
+    Scratch s;
+    if (!scratch_init(&s, g)) return NULL;
+    mpz_t v[7];
+    for (int i = 0; i < 7; i++) mpz_init(v[i]);
+    PyObject *out = NULL;
+    static const char *what[7] = {"m", "r0", "r1", "rs", "rs_hat", "rt0", "omega"};
+    for (int i = 0; i < 7; i++) if (!get_mpz_arg(g, v[i], args[i], s.buf, what[i])) goto done;
+    mpz_mul(s.a, v[0], v[3]); mpz_mod(s.a, s.a, g->p);                 /* ε = m s^ω */
+    gamma_hash(g, &s, s.b, v[1], v[2], s.a, v[4]);                        /* δ */
+    mpz_mul(s.c, v[6], s.b); mpz_mod(s.c, s.c, g->q);                  /* ωδ mod q */
+    fixed_base_pow(g, &g->fb[5], s.t, s.c);                               /* s̃1^(ωδ) */
+    mpz_mul(s.t, s.t, v[5]); mpz_mod(s.t, s.t, g->p);                  /* (s̃0 s̃1^δ)^ω */
+    unsigned char eta[32];
+    f_hash(g, &s, eta, s.t);
+    PyObject *eps = py_from_mpz(s.a, s.buf, g->width);
+    if (eps) { out = Py_BuildValue("(Ny#)", eps, (const char *)eta, (Py_ssize_t)32); }
+done:
+    for (int i = 0; i < 7; i++) mpz_clear(v[i]);
+    scratch_free(&s);
+    return out;
+}
+
+/* verify(cts, k̃00, k̃01, k̃10, k̃11) -> [(T0, T1) or None]: Eval's input check with sk_h.
+ * Full shape (four elements of G, 32-byte η), then η = f(T0 T1^δ), T0 = x0^k̃00 x1^k̃01, T1 = x0^k̃10 x1^k̃11. */
+static PyObject *Group_verify(Group *g, PyObject *args) {
+    PyObject *cts, *ko[4];
+    if (!PyArg_ParseTuple(args, "OOOOO", &cts, &ko[0], &ko[1], &ko[2], &ko[3])) return NULL;
+    Scratch s;
+    if (!scratch_init(&s, g)) return NULL;
+    Batch b = {0};
+    mpz_t kt[4];
+    for (int i = 0; i < 4; i++) mpz_init(kt[i]);
+    PyObject *out = NULL;
+    mpz_t *t = NULL;
+    char *good = NULL;
+    for (int i = 0; i < 4; i++) if (!get_mpz_arg(g, kt[i], ko[i], s.buf, "k̃")) goto done;
+    if (!batch_parse(g, &b, cts, s.buf)) goto done;
+    t = PyMem_Malloc(sizeof(mpz_t) * 2 * (b.n ? b.n : 1));
+    good = PyMem_Calloc(b.n ? b.n : 1, 1);
+    if (!t || !good) { PyErr_NoMemory(); goto done; }
+    for (Py_ssize_t i = 0; i < 2 * b.n; i++) mpz_init(t[i]);
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < b.n; i++) {
+        mpz_t *x = b.x + 4 * i;
+        if (!b.ok[i] || !in_group(g, x[0]) || !in_group(g, x[1]) || !in_group(g, x[2]) || !in_group(g, x[3])) continue;
+        mpz_powm(s.a, x[0], kt[0], g->p); mpz_powm(s.b, x[1], kt[1], g->p);
+        mpz_mul(t[2 * i], s.a, s.b); mpz_mod(t[2 * i], t[2 * i], g->p);
+        mpz_powm(s.a, x[0], kt[2], g->p); mpz_powm(s.b, x[1], kt[3], g->p);
+        mpz_mul(t[2 * i + 1], s.a, s.b); mpz_mod(t[2 * i + 1], t[2 * i + 1], g->p);
+        gamma_hash(g, &s, s.c, x[0], x[1], x[2], x[3]);
+        mpz_powm(s.a, t[2 * i + 1], s.c, g->p);
+        mpz_mul(s.a, s.a, t[2 * i]); mpz_mod(s.a, s.a, g->p);
+        unsigned char eta[32];
+        f_hash(g, &s, eta, s.a);
+        good[i] = equal32(eta, b.eta + 32 * i);
+    }
+    Py_END_ALLOW_THREADS
+    out = PyList_New(b.n);
+    if (!out) goto done;
+    for (Py_ssize_t i = 0; i < b.n; i++) {
+        PyObject *item;
+        if (good[i]) {
+            PyObject *t0 = py_from_mpz(t[2 * i], s.buf, g->width), *t1 = t0 ? py_from_mpz(t[2 * i + 1], s.buf, g->width) : NULL;
+            item = t1 ? PyTuple_Pack(2, t0, t1) : NULL;
+            Py_XDECREF(t0); Py_XDECREF(t1);
+            if (!item) { Py_CLEAR(out); goto done; }
+        } else {
+            item = Py_NewRef(Py_None);
+        }
+        PyList_SET_ITEM(out, i, item);
+    }
+done:
+    if (t) { for (Py_ssize_t i = 0; i < 2 * b.n; i++) mpz_clear(t[i]); PyMem_Free(t); }
+    PyMem_Free(good);
+    batch_free(&b);
+    for (int i = 0; i < 4; i++) mpz_clear(kt[i]);
+    scratch_free(&s);
+    return out;
+}
+
+/* eval(px0, px1, pε, pπ̂, pT0, pT1, cx0, cx1, cε, cπ̂, cT0, cT1) -> (x0, x1, ε, π̂, η): the online half of
+ * Eval for a prepared left operand (p…) and a verified right one (c…, with its tag bases). */
+static PyObject *Group_eval(Group *g, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 12) { PyErr_SetString(PyExc_TypeError, "eval takes 12 integers"); return NULL; }
+    Scratch s;
+    if (!scratch_init(&s, g)) return NULL;
+    mpz_t v[12];
+    for (int i = 0; i < 12; i++) mpz_init(v[i]);
+    PyObject *out = NULL;
+    for (int i = 0; i < 12; i++) if (!get_mpz_arg(g, v[i], args[i], s.buf, "an Eval operand")) goto done;
+    for (int k = 0; k < 4; k++) { mpz_mul(v[k], v[k], v[6 + k]); mpz_mod(v[k], v[k], g->p); }  /* x0, x1, ε, π̂ */
+    gamma_hash(g, &s, s.a, v[0], v[1], v[2], v[3]);
+    mpz_mul(s.b, v[5], v[11]); mpz_mod(s.b, s.b, g->p);   /* T1 */
+    mpz_powm(s.c, s.b, s.a, g->p);                         /* T1^δ */
+    mpz_mul(s.c, s.c, v[4]); mpz_mod(s.c, s.c, g->p);
+    mpz_mul(s.c, s.c, v[10]); mpz_mod(s.c, s.c, g->p);    /* T0 T1^δ */
+    unsigned char eta[32];
+    f_hash(g, &s, eta, s.c);
+    out = PyTuple_New(5);
+    if (!out) goto done;
+    for (int k = 0; k < 4; k++) {
+        PyObject *x = py_from_mpz(v[k], s.buf, g->width);
+        if (!x) { Py_CLEAR(out); goto done; }
+        PyTuple_SET_ITEM(out, k, x);
+    }
+    PyObject *e = PyBytes_FromStringAndSize((const char *)eta, 32);
+    if (!e) { Py_CLEAR(out); goto done; }
+    PyTuple_SET_ITEM(out, 4, e);
+done:
+    for (int i = 0; i < 12; i++) mpz_clear(v[i]);
+    scratch_free(&s);
+    return out;
+}
+
+/* dec_dh(cts, α, κ̂, τ0, τ1, q − κ) -> [m, None (⊥) or False (not a DH pair: the caller's general path)].
+ * The same steps as FastKHE.dec_many's α path: shape, x0, ε ∈ G; x1 = x0^α; π̂ = x0^κ̂;
+ * η = f(x0^(τ0 + δτ1)); m = ε x0^(q−κ). */
+static PyObject *Group_dec_dh(Group *g, PyObject *args) {
+    PyObject *cts, *ko[5];
+    if (!PyArg_ParseTuple(args, "OOOOOO", &cts, &ko[0], &ko[1], &ko[2], &ko[3], &ko[4])) return NULL;
+    Scratch s;
+    if (!scratch_init(&s, g)) return NULL;
+    Batch b = {0};
+    mpz_t k[5];
+    for (int i = 0; i < 5; i++) mpz_init(k[i]);
+    PyObject *out = NULL;
+    mpz_t *m = NULL;
+    char *state = NULL; /* 0 ⊥, 1 plaintext, 2 general path */
+    for (int i = 0; i < 5; i++) if (!get_mpz_arg(g, k[i], ko[i], s.buf, "a Dec exponent")) goto done;
+    if (!batch_parse(g, &b, cts, s.buf)) goto done;
+    m = PyMem_Malloc(sizeof(mpz_t) * (b.n ? b.n : 1));
+    state = PyMem_Calloc(b.n ? b.n : 1, 1);
+    if (!m || !state) { PyErr_NoMemory(); goto done; }
+    for (Py_ssize_t i = 0; i < b.n; i++) mpz_init(m[i]);
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < b.n; i++) {
+        mpz_t *x = b.x + 4 * i;
+        if (!b.ok[i] || !in_group(g, x[0]) || !in_range(g, x[1]) || !in_group(g, x[2]) || !in_range(g, x[3])) continue;
+        mpz_powm(s.a, x[0], k[0], g->p);
+        if (mpz_cmp(s.a, x[1]) != 0) {
+            /* not a DH pair: the general path if the whole shape holds, else ⊥ (as fast.py) */
+            if (in_group(g, x[1]) && in_group(g, x[3])) state[i] = 2;
+            continue;
+        }
+        mpz_powm(s.a, x[0], k[1], g->p);
+        if (mpz_cmp(s.a, x[3]) != 0) continue;
+        gamma_hash(g, &s, s.b, x[0], x[1], x[2], x[3]);
+        mpz_mul(s.c, s.b, k[3]); mpz_add(s.c, s.c, k[2]); mpz_mod(s.c, s.c, g->q);
+        mpz_powm(s.t, x[0], s.c, g->p);
+        unsigned char eta[32];
+        f_hash(g, &s, eta, s.t);
+        if (!equal32(eta, b.eta + 32 * i)) continue;
+        mpz_powm(s.a, x[0], k[4], g->p);
+        mpz_mul(m[i], x[2], s.a); mpz_mod(m[i], m[i], g->p);
+        state[i] = 1;
+    }
+    Py_END_ALLOW_THREADS
+    out = PyList_New(b.n);
+    if (!out) goto done;
+    for (Py_ssize_t i = 0; i < b.n; i++) {
+        PyObject *item = state[i] == 1 ? py_from_mpz(m[i], s.buf, g->width) : Py_NewRef(state[i] == 2 ? Py_False : Py_None);
+        if (!item) { Py_CLEAR(out); goto done; }
+        PyList_SET_ITEM(out, i, item);
+    }
+done:
+    if (m) { for (Py_ssize_t i = 0; i < b.n; i++) mpz_clear(m[i]); PyMem_Free(m); }
+    PyMem_Free(state);
+    batch_free(&b);
+    for (int i = 0; i < 5; i++) mpz_clear(k[i]);
+    scratch_free(&s);
+    return out;
+}
+
+/* powmod_list(xs, e) -> [x^e mod p]: the yardstick exponentiation (variable base), as GMP does it here. */
+static PyObject *Group_powmod_list(Group *g, PyObject *args) {
+    PyObject *xs, *eo;
+    if (!PyArg_ParseTuple(args, "OO", &xs, &eo)) return NULL;
+    PyObject *fast = PySequence_Fast(xs, "xs must be a sequence of ints");
+    if (!fast) return NULL;
+    Scratch s;
+    if (!scratch_init(&s, g)) { Py_DECREF(fast); return NULL; }
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fast);
+    mpz_t *v = PyMem_Malloc(sizeof(mpz_t) * (n ? n : 1));
+    PyObject *out = NULL;
+    if (!v) { PyErr_NoMemory(); goto done_alloc; }
+    for (Py_ssize_t i = 0; i < n; i++) mpz_init(v[i]);
+    if (!get_mpz_arg(g, s.a, eo, s.buf, "e")) goto done;
+    for (Py_ssize_t i = 0; i < n; i++) if (!get_mpz_arg(g, v[i], PySequence_Fast_GET_ITEM(fast, i), s.buf, "x")) goto done;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) mpz_powm(v[i], v[i], s.a, g->p);
+    Py_END_ALLOW_THREADS
+    out = PyList_New(n);
+    if (!out) goto done;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *x = py_from_mpz(v[i], s.buf, g->width);
+        if (!x) { Py_CLEAR(out); goto done; }
+        PyList_SET_ITEM(out, i, x);
+    }
+done:
+    for (Py_ssize_t i = 0; i < n; i++) mpz_clear(v[i]);
+done_alloc:
+    PyMem_Free(v);
+    scratch_free(&s);
+    Py_DECREF(fast);
+    return out;
+}
+
+static PyObject *Group_gamma(Group *g, PyObject *args) {
+    PyObject *o[4];
+    if (!PyArg_ParseTuple(args, "OOOO", &o[0], &o[1], &o[2], &o[3])) return NULL;
+    Scratch s;
+    if (!scratch_init(&s, g)) return NULL;
+    mpz_t v[4];
+    for (int i = 0; i < 4; i++) mpz_init(v[i]);
+    PyObject *out = NULL;
+    int ok = 1;
+    for (int i = 0; i < 4 && ok; i++) ok = get_mpz_arg(g, v[i], o[i], s.buf, "a group element");
+    if (ok) { gamma_hash(g, &s, s.a, v[0], v[1], v[2], v[3]); out = py_from_mpz(s.a, s.buf, g->width); }
+    for (int i = 0; i < 4; i++) mpz_clear(v[i]);
+    scratch_free(&s);
+    return out;
+}
+
+static PyObject *Group_f(Group *g, PyObject *z) {
+    Scratch s;
+    if (!scratch_init(&s, g)) return NULL;
+    PyObject *out = NULL;
+    if (get_mpz_arg(g, s.a, z, s.buf, "z")) {
+        unsigned char eta[32];
+        f_hash(g, &s, eta, s.a);
+        out = PyBytes_FromStringAndSize((const char *)eta, 32);
+    }
+    scratch_free(&s);
+    return out;
+}
+
+static PyObject *kernel_sha256(PyObject *self, PyObject *arg) {
+    Py_buffer b;
+    if (PyObject_GetBuffer(arg, &b, PyBUF_SIMPLE) < 0) return NULL;
+    sha256_ctx c;
+    unsigned char d[32];
+    sha256_init(&c);
+    sha256_update(&c, b.buf, (size_t)b.len);
+    sha256_final(&c, d);
+    PyBuffer_Release(&b);
+    return PyBytes_FromStringAndSize((const char *)d, 32);
+}
+
+static PyObject *Group_get_width(Group *g, void *closure) { return PyLong_FromSize_t(g->width); }
+
+static PyMethodDef Group_methods[] = {
+    {"randomizers", (PyCFunction)Group_randomizers, METH_O, "randomizers(omegas) -> [(g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω, s̃1^ω)]"},
+    {"pow_fixed", (PyCFunction)Group_pow_fixed, METH_VARARGS, "pow_fixed(k, e) -> bases[k]^(e mod q)"},
+    {"enc", (PyCFunction)(void (*)(void))Group_enc, METH_FASTCALL, "enc(m, r0, r1, rs, rs_hat, rt0, omega) -> (ε, η)"},
+    {"verify", (PyCFunction)Group_verify, METH_VARARGS, "verify(cts, k̃00, k̃01, k̃10, k̃11) -> [(T0, T1) or None]"},
+    {"eval", (PyCFunction)(void (*)(void))Group_eval, METH_FASTCALL, "eval(prepared 6, right 6) -> ciphertext"},
+    {"dec_dh", (PyCFunction)Group_dec_dh, METH_VARARGS, "dec_dh(cts, α, κ̂, τ0, τ1, q−κ) -> [m, None or False]"},
+    {"powmod_list", (PyCFunction)Group_powmod_list, METH_VARARGS, "powmod_list(xs, e) -> [x^e mod p]"},
+    {"gamma", (PyCFunction)Group_gamma, METH_VARARGS, "gamma(x0, x1, ε, π̂) -> Γ mod q"},
+    {"f", (PyCFunction)Group_f, METH_O, "f(z) -> 32 bytes"},
+    {NULL}};
+
+static PyGetSetDef Group_getset[] = {{"width", (getter)Group_get_width, NULL, "bytes per group element", NULL}, {NULL}};
+
+static PyTypeObject GroupType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "khe_stage.daemon.khe._kernel.Group",
+    .tp_basicsize = sizeof(Group),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "Group(p, bases, gamma_domain, f_domain, window=8): G ⊂ Z_p* with fixed-base tables for bases",
+    .tp_new = Group_new,
+    .tp_init = (initproc)Group_init,
+    .tp_dealloc = (destructor)Group_dealloc,
+    .tp_methods = Group_methods,
+    .tp_getset = Group_getset,
+};
+
+static PyMethodDef module_methods[] = {{"sha256", kernel_sha256, METH_O, "sha256(data) -> digest (for tests)"}, {NULL}};
+
+static struct PyModuleDef kernel_module = {PyModuleDef_HEAD_INIT, "_kernel", "khe-stage's compiled KHE kernel (GMP)", -1, module_methods};
+
+PyMODINIT_FUNC PyInit__kernel(void) {
+    if (PyType_Ready(&GroupType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&kernel_module);
+    if (!m) return NULL;
+    Py_INCREF(&GroupType);
+    if (PyModule_AddObject(m, "Group", (PyObject *)&GroupType) < 0) { Py_DECREF(&GroupType); Py_DECREF(m); return NULL; }
+    PyModule_AddStringConstant(m, "GMP_VERSION", gmp_version);
+    return m;
+}

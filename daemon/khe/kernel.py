@@ -1,0 +1,141 @@
+"""The arithmetic kernel in use: the compiled one (`_kernel.c`, on the system's GMP) or pure gmpy2.
+
+    make(pk, skh=None, skd=None) -> KernelKHE if the compiled kernel is importable, else FastKHE
+    NAME                         "c-gmp <version>" or "gmpy2 (compiled kernel not built: …)"
+
+`KernelKHE` is `FastKHE` with its per-ciphertext loops (Enc, verification, Eval, Dec) and the
+randomizers moved into C; it computes the same values (tests/test_khe_fast.py runs every
+equality test on both against the textbook oracle).  Two things differ in *how*:
+
+- the randomizers come from fixed-base tables of g0, g1, s, ŝ, s̃0, s̃1 (``window`` bits per
+  row: |q|/w multiplications per power, no squarings), and Enc's tag power (s̃1^ω)^δ is
+  s̃1^(ωδ mod q) from the same table, so Enc costs no general exponentiation at all;
+- numbers are Python ints (the C side converts them to its own GMP's numbers; gmpy2's wheels
+  carry another GMP, and the two never share a number).
+
+Set ``KHE_STAGE_KERNEL=gmpy2`` to run the pure path on a machine that has the compiled one.
+"""
+from __future__ import annotations
+
+import os
+import secrets
+from typing import Sequence
+
+from gmpy2 import mpz
+
+from khe_stage.daemon.khe.fast import FastKHE, Prepared, Randomizer, Verified
+from khe_stage.daemon.khe.types import BOTTOM, F_DOMAIN, GAMMA_DOMAIN, Ciphertext, DecryptionKey, HomomorphicKey, PublicKey
+
+try:
+    from khe_stage.daemon.khe import _kernel
+except ImportError as exc:  # not built: no compiler or no GMP headers where it was installed
+    _kernel = None
+    _WHY_NOT = f"compiled kernel not built: {exc}"
+else:
+    _WHY_NOT = ""
+
+FORCED_PURE = os.environ.get("KHE_STAGE_KERNEL", "").strip().lower() == "gmpy2"
+WINDOW_BITS = 8
+
+
+def compiled_available() -> bool:
+    return _kernel is not None
+
+
+def name(pure: bool | None = None) -> str:
+    """What `make` gives: "c-gmp 6.2.1" or "gmpy2 (…why…)"."""
+    if pure is None:
+        pure = FORCED_PURE
+    if _kernel is None:
+        return f"gmpy2 ({_WHY_NOT})"
+    if pure:
+        return "gmpy2 (KHE_STAGE_KERNEL=gmpy2)"
+    return f"c-gmp {_kernel.GMP_VERSION}"
+
+
+def make(pk: PublicKey, skh: HomomorphicKey | None = None, skd: DecryptionKey | None = None, pure: bool | None = None):
+    """The fastest implementation available here (``pure=True`` forces FastKHE)."""
+    if pure is None:
+        pure = FORCED_PURE
+    if pure or _kernel is None:
+        return FastKHE(pk, skh=skh, skd=skd)
+    return KernelKHE(pk, skh=skh, skd=skd)
+
+
+class KernelKHE(FastKHE):
+    """FastKHE with the loops in C (`_kernel.Group`); same interface, Python-int values."""
+
+    kernel = "c-gmp"
+
+    def __init__(self, pk: PublicKey, skh: HomomorphicKey | None = None, skd: DecryptionKey | None = None,
+                 window: int = WINDOW_BITS):
+        if _kernel is None:
+            raise RuntimeError(name())
+        super().__init__(pk, skh=skh, skd=skd)
+        self._group = _kernel.Group(pk.p, [pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1],
+                                    GAMMA_DOMAIN, F_DOMAIN, window)
+        self._p_int, self._q_int = int(pk.p), int(pk.q)
+        if self._has_skh:
+            self._kt_int = tuple(int(v) for v in self._kt)
+        if self._alpha is not None:
+            self._dec_exponents = tuple(int(v) for v in (self._alpha, self._kappa_hat, *self._tau, self._kappa_inv))
+
+    def __repr__(self) -> str:
+        return f"KernelKHE(bits={self.pk.bits}, eval={self._has_skh}, dec={self._has_skd})"
+
+    def randomizers(self, n: int) -> list[Randomizer]:
+        if n <= 0:
+            return []
+        q = self._q_int
+        ws = [secrets.randbelow(q) for _ in range(n)]
+        return [Randomizer(*r, omega=w) for r, w in zip(self._group.randomizers(ws), ws)]
+
+    def randomizer_from_omega(self, omega: int) -> Randomizer:
+        w = int(omega) % self._q_int
+        return Randomizer(*self._group.randomizers([w])[0], omega=w)
+
+    def enc(self, m, rnd: Randomizer) -> Ciphertext:
+        if rnd.omega is None:  # a randomizer made without its ω (FastKHE's): the general formula
+            return super().enc(m, rnd)
+        eps, eta = self._group.enc(int(m), int(rnd.r0), int(rnd.r1), int(rnd.rs), int(rnd.rs_hat), int(rnd.rt0), rnd.omega)
+        return Ciphertext(int(rnd.r0), int(rnd.r1), eps, int(rnd.rs_hat), eta)
+
+    def verify_many(self, cts: Sequence) -> list:
+        if not self._has_skh:
+            raise PermissionError("this key holder has no homomorphic-operation key")
+        tags = self._group.verify(list(cts), *self._kt_int)
+        out = []
+        for c, t in zip(cts, tags):
+            if t is None:
+                out.append(BOTTOM)
+            else:
+                x0, x1, eps, pi_hat, eta = c
+                out.append(Verified(Ciphertext(int(x0), int(x1), int(eps), int(pi_hat), bytes(eta)), t[0], t[1]))
+        return out
+
+    def prepare(self, left: Verified, rnd: Randomizer) -> Prepared:
+        p = self._p_int
+        c = left.c
+        return Prepared(c, int(c.x0) * int(rnd.r0) % p, int(c.x1) * int(rnd.r1) % p, int(c.eps) * int(rnd.rs) % p,
+                        int(c.pi_hat) * int(rnd.rs_hat) % p, int(left.t0) * int(rnd.rt0) % p, int(left.t1) * int(rnd.rt1) % p)
+
+    def eval_prepared(self, prep: Prepared, right: Verified) -> Ciphertext:
+        c = right.c
+        return Ciphertext(*self._group.eval(prep.x0, prep.x1, prep.eps, prep.pi_hat, prep.t0, prep.t1,
+                                            c.x0, c.x1, c.eps, c.pi_hat, right.t0, right.t1))
+
+    def dec_many(self, cts: Sequence) -> list:
+        if not self._has_skd:
+            raise PermissionError("this key holder has no decryption key")
+        if self._alpha is None:
+            return [v if v is BOTTOM else int(v) for v in super().dec_many(cts)]
+        cts = list(cts)
+        res = self._group.dec_dh(cts, *self._dec_exponents)
+        out = [BOTTOM if r is None or r is False else r for r in res]
+        general = [i for i, r in enumerate(res) if r is False]
+        if general:  # not a DH pair (only an insider makes one): the paper's formulas, as FastKHE
+            self._dec_general(cts, out, general, [mpz(cts[i][0]) for i in general], [mpz(cts[i][1]) for i in general])
+            for i in general:
+                if out[i] is not BOTTOM:
+                    out[i] = int(out[i])
+        return out

@@ -1,0 +1,121 @@
+"""The compiled kernel's primitives, each against an independent reference (hashlib, pow, the
+oracle), and the build itself: where a compiler and GMP's headers exist, it must be there."""
+import hashlib
+import os
+import shutil
+import sysconfig
+import threading
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from khe_stage.daemon.khe import kernel
+from khe_stage.daemon.khe import textbook as T
+from khe_stage.daemon.khe.types import F_DOMAIN, GAMMA_DOMAIN, f_hash, gamma_hash
+
+
+def _could_build() -> bool:
+    """A C compiler, Python's headers and GMP's headers: what setup.py needs."""
+    include = Path(sysconfig.get_paths()["include"]) / "Python.h"
+    gmp = any(Path(d, "gmp.h").exists() for d in ("/usr/include", "/usr/local/include", f"/usr/include/{os.uname().machine}-linux-gnu"))
+    return bool(shutil.which("cc") or shutil.which("gcc")) and include.exists() and gmp
+
+
+def test_the_kernel_is_built_wherever_it_can_be():
+    # So that the c-gmp half of the equality tests never skips silently on CI.
+    if _could_build():
+        assert kernel.compiled_available(), kernel.name()
+        assert kernel.name(pure=False).startswith("c-gmp ")
+    else:
+        assert kernel.name().startswith("gmpy2 (")
+    assert kernel.name(pure=True).startswith("gmpy2")
+
+
+needs_kernel = pytest.mark.skipif(not kernel.compiled_available(), reason=kernel.name())
+
+
+@needs_kernel
+@settings(max_examples=200, deadline=None)
+@given(data=st.one_of(st.binary(max_size=300), st.integers(0, 200).map(lambda n: b"a" * n)))
+def test_sha256_is_hashlibs(data):
+    assert kernel._kernel.sha256(data) == hashlib.sha256(data).digest()
+
+
+@pytest.fixture(scope="module")
+def group(keyset):
+    pk, _, _ = keyset
+    bases = [pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1]
+    return pk, {w: kernel._kernel.Group(pk.p, bases, GAMMA_DOMAIN, F_DOMAIN, w) for w in (1, 3, 8)}
+
+
+@needs_kernel
+@settings(max_examples=60, deadline=None)
+@given(e=st.integers(min_value=0, max_value=2**200))
+def test_fixed_base_powers_are_pow(group, e):
+    pk, groups = group
+    bases = [pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1]
+    for g in groups.values():
+        for k in (0, 5):
+            assert g.pow_fixed(k, e % pk.p) == pow(bases[k], e % pk.p % pk.q, pk.p)
+
+
+@needs_kernel
+def test_fixed_base_powers_at_the_edges(group):
+    pk, groups = group
+    for g in groups.values():
+        for e in (0, 1, 2, pk.q - 1, pk.q, pk.q + 1, pk.p - 1):
+            assert g.pow_fixed(0, e) == pow(pk.g0, e % pk.q, pk.p)
+
+
+@needs_kernel
+@settings(max_examples=40, deadline=None)
+@given(xs=st.lists(st.integers(min_value=0), min_size=4, max_size=4))
+def test_gamma_and_f_are_the_types_hashes(group, xs):
+    pk, groups = group
+    xs = [x % pk.p for x in xs]
+    g = groups[8]
+    assert g.gamma(*xs) == gamma_hash(pk, *xs)
+    assert g.f(xs[0]) == f_hash(pk, xs[0])
+
+
+@needs_kernel
+def test_bad_arguments_are_errors_not_crashes(group):
+    pk, groups = group
+    g = groups[8]
+    for bad in (-1, pk.p << 8, "x", 1.5, None):
+        with pytest.raises(ValueError):
+            g.pow_fixed(0, bad)
+        with pytest.raises(ValueError):
+            g.dec_dh([], bad, 1, 1, 1, 1)
+    with pytest.raises(ValueError):
+        g.pow_fixed(6, 1)
+    with pytest.raises(TypeError):
+        g.enc(1, 2, 3)
+    with pytest.raises(TypeError):
+        g.verify(5, 1, 1, 1, 1)  # not a sequence
+    with pytest.raises(ValueError, match="not an element of G"):
+        kernel._kernel.Group(pk.p, [pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.p - 1], GAMMA_DOMAIN, F_DOMAIN)
+    with pytest.raises(ValueError, match="window"):
+        kernel._kernel.Group(pk.p, None, GAMMA_DOMAIN, F_DOMAIN, 0)
+
+
+@needs_kernel
+def test_batches_from_two_threads_at_once_give_the_oracles_plaintexts(keyset):
+    # The kernel releases the GIL inside a batch: two concurrent batches must not share scratch.
+    pk, skd, _ = keyset
+    khe = kernel.KernelKHE(pk, skd=skd)
+    ms = [pow(pk.g0, k, pk.p) for k in range(2, 42)]
+    cts = [T.enc(pk, m) for m in ms]
+    results = [None, None]
+
+    def work(n):
+        results[n] = [khe.dec_many(cts) for _ in range(20)]
+
+    threads = [threading.Thread(target=work, args=(n,)) for n in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(r == ms for rs in results for r in rs)
