@@ -130,11 +130,53 @@ static PyObject *py_from_mpz(const mpz_t x, unsigned char *buf, size_t width) {
 /* ---- the group: p, q, widths, the hash domains and the fixed-base tables ------------------- */
 #define NBASES 6
 
+/* Montgomery multiplication on n-limb numbers (R = 2^(n·GMP_NUMB_BITS)), for the fixed-base tables:
+ * mpz_mul + mpz_mod costs several times one step of mpz_powm (which works this way inside). */
 typedef struct {
-    int rows, window;  /* table[r][d-1] = g^(d · 2^(w·r)), d = 1 … 2^w − 1 */
-    mpz_t *entries;    /* rows × (2^w − 1) */
+    mp_size_t n;     /* limbs of p */
+    mp_limb_t *p;    /* p, n limbs */
+    mp_limb_t pinv;  /* −p^(−1) mod 2^GMP_NUMB_BITS */
+} Mont;
+
+static mp_limb_t neg_inverse(mp_limb_t p0) {
+    mp_limb_t x = p0; /* p0·p0 ≡ 1 mod 8 for odd p0; each Newton step doubles the correct bits */
+    for (int i = 0; i < 6; i++) x *= 2 - p0 * x;
+    return (mp_limb_t)0 - x;
+}
+
+/* r = a·b·R^(−1) mod p for a, b < p (r may alias a or b); t: scratch of 2n + 1 limbs. */
+static void mont_mul(const Mont *m, mp_limb_t *r, const mp_limb_t *a, const mp_limb_t *b, mp_limb_t *t) {
+    mp_size_t n = m->n;
+    mpn_mul_n(t, a, b, n);
+    t[2 * n] = 0;
+    for (mp_size_t i = 0; i < n; i++) {
+        mp_limb_t c = mpn_addmul_1(t + i, m->p, n, t[i] * m->pinv); /* makes t[i] zero */
+        mpn_add_1(t + i + n, t + i + n, n + 1 - i, c);
+    }
+    /* t[n … 2n] < 2p */
+    if (t[2 * n] || mpn_cmp(t + n, m->p, n) >= 0) mpn_sub_n(r, t + n, m->p, n);
+    else mpn_copyi(r, t + n, n);
+}
+
+/* limbs (n, little-endian, zero-padded) of x mod p, times R if `to_mont` */
+static void mont_from_mpz(const Mont *m, mp_limb_t *out, const mpz_t x, const mpz_t p, int to_mont) {
+    mpz_t t;
+    mpz_init(t);
+    if (to_mont) mpz_mul_2exp(t, x, (mp_bitcnt_t)m->n * GMP_NUMB_BITS);
+    else mpz_set(t, x);
+    mpz_mod(t, t, p);
+    mp_size_t k = (mp_size_t)mpz_size(t);
+    memset(out, 0, sizeof(mp_limb_t) * m->n);
+    if (k) memcpy(out, mpz_limbs_read(t), sizeof(mp_limb_t) * k);
+    mpz_clear(t);
+}
+
+typedef struct {
+    int rows, window;  /* entry (r, d) = g^(d · 2^(w·r)) · R mod p, d = 1 … 2^w − 1 */
+    mp_limb_t *entries; /* rows × (2^w − 1) × n limbs */
 } FixedBase;
 
+/* ---- the group: p, q, widths, the hash domains and the fixed-base tables ------------------- */
 typedef struct {
     PyObject_HEAD
     mpz_t p, q;
@@ -142,17 +184,21 @@ typedef struct {
     unsigned char *gamma_domain, *f_domain;
     size_t gamma_len, f_len;
     int have_bases, have_numbers;
+    int last_batch_held; /* whether dec_dh's last batch passed the batch test (for tests and bench) */
+    Mont mont;
     FixedBase fb[NBASES];
 } Group;
 
 typedef struct { /* scratch of one call: never shared between threads */
     mpz_t a, b, c, t;
     unsigned char *buf;
+    mp_limb_t *limbs; /* 4n + 1: accumulator, one, and mont_mul's 2n + 1 */
 } Scratch;
 
 static int scratch_init(Scratch *s, Group *g) {
     s->buf = PyMem_Malloc(4 * g->width + 64 + g->gamma_len + g->f_len);
-    if (!s->buf) { PyErr_NoMemory(); return 0; }
+    s->limbs = PyMem_Malloc(sizeof(mp_limb_t) * (4 * (size_t)g->mont.n + 2));
+    if (!s->buf || !s->limbs) { PyMem_Free(s->buf); PyMem_Free(s->limbs); PyErr_NoMemory(); return 0; }
     mpz_inits(s->a, s->b, s->c, s->t, NULL);
     return 1;
 }
@@ -160,45 +206,43 @@ static int scratch_init(Scratch *s, Group *g) {
 static void scratch_free(Scratch *s) {
     mpz_clears(s->a, s->b, s->c, s->t, NULL);
     PyMem_Free(s->buf);
+    PyMem_Free(s->limbs);
 }
 
 static void fixed_base_free(FixedBase *f) {
-    if (!f->entries) return;
-    int per = (1 << f->window) - 1;
-    for (int i = 0; i < f->rows * per; i++) mpz_clear(f->entries[i]);
     PyMem_Free(f->entries);
     f->entries = NULL;
 }
 
 static int fixed_base_build(Group *g, FixedBase *f, const mpz_t base, int window) {
-    int per = (1 << window) - 1;
+    const Mont *m = &g->mont;
+    mp_size_t n = m->n;
+    size_t per = ((size_t)1 << window) - 1;
     f->window = window;
     f->rows = (int)((mpz_sizeinbase(g->q, 2) + window - 1) / window);
-    f->entries = PyMem_Malloc(sizeof(mpz_t) * (size_t)f->rows * per);
-    if (!f->entries) { PyErr_NoMemory(); return 0; }
-    mpz_t row_base;
-    mpz_init_set(row_base, base);
+    f->entries = PyMem_Malloc(sizeof(mp_limb_t) * n * per * f->rows);
+    mp_limb_t *row_base = PyMem_Malloc(sizeof(mp_limb_t) * (3 * n + 1));
+    if (!f->entries || !row_base) { PyMem_Free(f->entries); f->entries = NULL; PyMem_Free(row_base); PyErr_NoMemory(); return 0; }
+    mp_limb_t *t = row_base + n;
+    mont_from_mpz(m, row_base, base, g->p, 1);
     for (int r = 0; r < f->rows; r++) {
-        mpz_t *row = f->entries + (size_t)r * per;
-        mpz_init_set(row[0], row_base);
-        for (int d = 1; d < per; d++) {
-            mpz_init(row[d]);
-            mpz_mul(row[d], row[d - 1], row_base);
-            mpz_mod(row[d], row[d], g->p);
-        }
-        /* next row's base: row_base^(2^w) = row[per-1] · row_base */
-        mpz_mul(row_base, row[per - 1], row_base);
-        mpz_mod(row_base, row_base, g->p);
+        mp_limb_t *row = f->entries + (size_t)r * per * n;
+        mpn_copyi(row, row_base, n);
+        for (size_t d = 1; d < per; d++) mont_mul(m, row + d * n, row + (d - 1) * n, row_base, t);
+        mont_mul(m, row_base, row + (per - 1) * n, row_base, t); /* next row's base: row_base^(2^w) */
     }
-    mpz_clear(row_base);
+    PyMem_Free(row_base);
     return 1;
 }
 
 /* out = base^e for 0 ≤ e < 2^(w·rows): one table entry per non-zero w-bit digit of e. */
-static void fixed_base_pow(Group *g, const FixedBase *f, mpz_t out, const mpz_t e) {
-    int per = (1 << f->window) - 1, w = f->window;
+static void fixed_base_pow(Group *g, Scratch *s, const FixedBase *f, mpz_t out, const mpz_t e) {
+    const Mont *m = &g->mont;
+    mp_size_t n = m->n;
+    size_t per = ((size_t)1 << f->window) - 1, w = (size_t)f->window;
     size_t nlimbs = mpz_size(e);
-    mpz_set_ui(out, 1);
+    mp_limb_t *acc = s->limbs, *one = s->limbs + n, *t = s->limbs + 2 * n;
+    int started = 0;
     for (int r = 0; r < f->rows; r++) {
         /* the w bits of e from bit r·w on, read from its limbs (a digit may straddle two) */
         size_t bit = (size_t)r * w, limb = bit / GMP_NUMB_BITS, shift = bit % GMP_NUMB_BITS;
@@ -207,11 +251,16 @@ static void fixed_base_pow(Group *g, const FixedBase *f, mpz_t out, const mpz_t 
         if (shift + w > GMP_NUMB_BITS && limb + 1 < nlimbs)
             d |= mpz_getlimbn(e, (mp_size_t)limb + 1) << (GMP_NUMB_BITS - shift);
         d &= (mp_limb_t)per;
-        if (d) {
-            mpz_mul(out, out, f->entries[(size_t)r * per + d - 1]);
-            mpz_mod(out, out, g->p);
-        }
+        if (!d) continue;
+        const mp_limb_t *entry = f->entries + ((size_t)r * per + d - 1) * n;
+        if (started) mont_mul(m, acc, acc, entry, t);
+        else { mpn_copyi(acc, entry, n); started = 1; }
     }
+    if (!started) { mpz_set_ui(out, 1); return; }
+    memset(one, 0, sizeof(mp_limb_t) * n);
+    one[0] = 1;
+    mont_mul(m, acc, acc, one, t); /* out of Montgomery form */
+    mpz_import(out, (size_t)n, -1, sizeof(mp_limb_t), 0, 0, acc);
 }
 
 /* δ = Γ(x0, x1, ε, π̂) mod q, into out. */
@@ -318,6 +367,7 @@ static PyObject *Group_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
 static void Group_dealloc(Group *g) {
     for (int i = 0; i < NBASES; i++) fixed_base_free(&g->fb[i]);
     if (g->have_numbers) mpz_clears(g->p, g->q, NULL);
+    PyMem_Free(g->mont.p);
     PyMem_Free(g->gamma_domain);
     PyMem_Free(g->f_domain);
     Py_TYPE(g)->tp_free((PyObject *)g);
@@ -345,6 +395,12 @@ static int Group_init(Group *g, PyObject *args, PyObject *kw) {
     Py_DECREF(pl);
     mpz_sub_ui(g->q, g->p, 1);
     mpz_fdiv_q_2exp(g->q, g->q, 1);
+    if (mpz_even_p(g->p)) { PyMem_Free(buf); PyErr_SetString(PyExc_ValueError, "p must be odd"); goto done; }
+    g->mont.n = (mp_size_t)mpz_size(g->p);
+    g->mont.p = PyMem_Malloc(sizeof(mp_limb_t) * g->mont.n);
+    if (!g->mont.p) { PyMem_Free(buf); PyErr_NoMemory(); goto done; }
+    memcpy(g->mont.p, mpz_limbs_read(g->p), sizeof(mp_limb_t) * g->mont.n);
+    g->mont.pinv = neg_inverse(g->mont.p[0]);
     g->gamma_len = (size_t)gd.len; g->f_len = (size_t)fd.len;
     g->gamma_domain = PyMem_Malloc(gd.len + 1); g->f_domain = PyMem_Malloc(fd.len + 1);
     if (!g->gamma_domain || !g->f_domain) { PyMem_Free(buf); PyErr_NoMemory(); goto done; }
@@ -383,10 +439,12 @@ static PyObject *Group_randomizers(Group *g, PyObject *omegas) {
     PyObject *fast = PySequence_Fast(omegas, "omegas must be a sequence of ints");
     if (!fast) return NULL;
     Py_ssize_t n = PySequence_Fast_GET_SIZE(fast);
+    Scratch s;
+    if (!scratch_init(&s, g)) { Py_DECREF(fast); return NULL; }
     mpz_t *w = PyMem_Malloc(sizeof(mpz_t) * (n ? n : 1)), *r = PyMem_Malloc(sizeof(mpz_t) * NBASES * (n ? n : 1));
-    unsigned char *buf = PyMem_Malloc(g->width);
+    unsigned char *buf = s.buf;
     PyObject *out = NULL;
-    if (!w || !r || !buf) { PyErr_NoMemory(); goto fail_alloc; }
+    if (!w || !r) { PyErr_NoMemory(); goto fail_alloc; }
     for (Py_ssize_t i = 0; i < n; i++) mpz_init(w[i]);
     for (Py_ssize_t i = 0; i < NBASES * n; i++) mpz_init(r[i]);
     for (Py_ssize_t i = 0; i < n; i++) {
@@ -395,7 +453,7 @@ static PyObject *Group_randomizers(Group *g, PyObject *omegas) {
     }
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < n; i++)
-        for (int k = 0; k < NBASES; k++) fixed_base_pow(g, &g->fb[k], r[NBASES * i + k], w[i]);
+        for (int k = 0; k < NBASES; k++) fixed_base_pow(g, &s, &g->fb[k], r[NBASES * i + k], w[i]);
     Py_END_ALLOW_THREADS
     out = PyList_New(n);
     if (!out) goto fail;
@@ -413,7 +471,8 @@ fail:
     for (Py_ssize_t i = 0; i < n; i++) mpz_clear(w[i]);
     for (Py_ssize_t i = 0; i < NBASES * n; i++) mpz_clear(r[i]);
 fail_alloc:
-    PyMem_Free(w); PyMem_Free(r); PyMem_Free(buf);
+    PyMem_Free(w); PyMem_Free(r);
+    scratch_free(&s);
     Py_DECREF(fast);
     return out;
 }
@@ -429,7 +488,7 @@ static PyObject *Group_pow_fixed(Group *g, PyObject *args) {
     PyObject *out = NULL;
     if (get_mpz_arg(g, s.a, e, s.buf, "e")) {
         mpz_mod(s.a, s.a, g->q);
-        fixed_base_pow(g, &g->fb[k], s.b, s.a);
+        fixed_base_pow(g, &s, &g->fb[k], s.b, s.a);
         out = py_from_mpz(s.b, s.buf, g->width);
     }
     scratch_free(&s);
@@ -451,7 +510,7 @@ static PyObject *Group_enc(Group *g, PyObject *const *args, Py_ssize_t nargs) {
     mpz_mul(s.a, v[0], v[3]); mpz_mod(s.a, s.a, g->p);                 /* ε = m s^ω */
     gamma_hash(g, &s, s.b, v[1], v[2], s.a, v[4]);                        /* δ */
     mpz_mul(s.c, v[6], s.b); mpz_mod(s.c, s.c, g->q);                  /* ωδ mod q */
-    fixed_base_pow(g, &g->fb[5], s.t, s.c);                               /* s̃1^(ωδ) */
+    fixed_base_pow(g, &s, &g->fb[5], s.t, s.c);                               /* s̃1^(ωδ) */
     mpz_mul(s.t, s.t, v[5]); mpz_mod(s.t, s.t, g->p);                  /* (s̃0 s̃1^δ)^ω */
     unsigned char eta[32];
     f_hash(g, &s, eta, s.t);
@@ -555,12 +614,97 @@ done:
     return out;
 }
 
-/* dec_dh(cts, α, κ̂, τ0, τ1, q − κ) -> [m, None (⊥) or False (not a DH pair: the caller's general path)].
- * The same steps as FastKHE.dec_many's α path: shape, x0, ε ∈ G; x1 = x0^α; π̂ = x0^κ̂;
- * η = f(x0^(τ0 + δτ1)); m = ε x0^(q−κ). */
+/* ---- batch verification of Dec's two fixed-exponent relations ------------------------------ */
+/* The small-exponent test (Bellare, Garay and Rabin 1998) in G, of prime order q: for ciphertexts
+ * with x0, x1, π̂ ∈ G and independent uniform 64-bit r_i, s_i,
+ *     ∏ x1_i^r_i · π̂_i^s_i  =  (∏ x0_i^r_i)^α · (∏ x0_i^s_i)^κ̂
+ * holds for every batch in which x1_i = x0_i^α and π̂_i = x0_i^κ̂ for all i, and for any other batch
+ * with probability at most max(2^−64, 1/q).  Cost: about 4·64·n/2 multiplications and two
+ * exponentiations, against 2n exponentiations checked one by one. */
+#define BATCH_EXPONENT_BITS 64
+
+/* acc = ∏ bases[i]^e[i] (Montgomery form in and out; 64-bit exponents; Straus, one bit at a time). */
+static void multi_exp64(const Mont *m, mp_limb_t *acc, mp_limb_t *const *bases, const uint64_t *e, size_t n,
+                        const mp_limb_t *mont_one, mp_limb_t *t) {
+    int started = 0;
+    for (int bit = BATCH_EXPONENT_BITS - 1; bit >= 0; bit--) {
+        if (started) mont_mul(m, acc, acc, acc, t);
+        for (size_t i = 0; i < n; i++) {
+            if (!(e[i] >> bit & 1)) continue;
+            if (started) mont_mul(m, acc, acc, bases[i], t);
+            else { mpn_copyi(acc, bases[i], m->n); started = 1; }
+        }
+    }
+    if (!started) mpn_copyi(acc, mont_one, m->n);
+}
+
+static uint64_t load64(const unsigned char *b) {
+    uint64_t v = 0;
+    for (int i = 0; i < 8; i++) v = v << 8 | b[i];
+    return v;
+}
+
+/* 1 if the batch `idx` (ciphertexts of b, all four elements in G) passes the test above. */
+static int dh_batch_holds(Group *g, Scratch *s, Batch *b, const Py_ssize_t *idx, size_t n, const mpz_t alpha,
+                          const mpz_t kappa_hat, const unsigned char *randomness) {
+    const Mont *m = &g->mont;
+    mp_size_t nl = m->n;
+    int holds = 0;
+    mp_limb_t *limbs = PyMem_RawMalloc(sizeof(mp_limb_t) * nl * (3 * n + 5) + 1);
+    mp_limb_t **bases = PyMem_RawMalloc(sizeof(mp_limb_t *) * 2 * n);
+    uint64_t *e = PyMem_RawMalloc(sizeof(uint64_t) * 4 * n); /* [r0 s0 r1 s1 …], then [r…], then [s…] */
+    mp_limb_t unit[64], *u = nl <= 64 ? unit : PyMem_RawMalloc(sizeof(mp_limb_t) * nl);
+    if (!limbs || !bases || !e || !u) goto done; /* no memory: report "fails", so the caller checks one by one */
+    mp_limb_t *x0 = limbs, *x1p = limbs + nl * n, *acc = limbs + 3 * nl * n, *one = acc + nl, *t = one + nl;
+    memset(u, 0, sizeof(mp_limb_t) * nl);
+    u[0] = 1;
+    mpz_set_ui(s->a, 1);
+    mont_from_mpz(m, one, s->a, g->p, 1);
+    for (size_t k = 0; k < n; k++) {
+        mpz_t *x = b->x + 4 * idx[k];
+        mont_from_mpz(m, x0 + nl * k, x[0], g->p, 1);
+        mont_from_mpz(m, x1p + nl * (2 * k), x[1], g->p, 1);
+        mont_from_mpz(m, x1p + nl * (2 * k + 1), x[3], g->p, 1);
+        bases[2 * k] = x1p + nl * (2 * k);
+        bases[2 * k + 1] = x1p + nl * (2 * k + 1);
+        e[2 * k] = e[2 * n + k] = load64(randomness + 16 * k);          /* r_k */
+        e[2 * k + 1] = e[3 * n + k] = load64(randomness + 16 * k + 8);  /* s_k */
+    }
+    multi_exp64(m, acc, bases, e, 2 * n, one, t); /* ∏ x1^r π̂^s */
+    mont_mul(m, acc, acc, u, t);
+    mpz_import(s->a, (size_t)nl, -1, sizeof(mp_limb_t), 0, 0, acc);
+    for (size_t k = 0; k < n; k++) bases[k] = x0 + nl * k;
+    multi_exp64(m, acc, bases, e + 2 * n, n, one, t); /* A = ∏ x0^r */
+    mont_mul(m, acc, acc, u, t);
+    mpz_import(s->b, (size_t)nl, -1, sizeof(mp_limb_t), 0, 0, acc);
+    multi_exp64(m, acc, bases, e + 3 * n, n, one, t); /* B = ∏ x0^s */
+    mont_mul(m, acc, acc, u, t);
+    mpz_import(s->c, (size_t)nl, -1, sizeof(mp_limb_t), 0, 0, acc);
+    mpz_powm(s->b, s->b, alpha, g->p);
+    mpz_powm(s->c, s->c, kappa_hat, g->p);
+    mpz_mul(s->b, s->b, s->c);
+    mpz_mod(s->b, s->b, g->p);
+    holds = mpz_cmp(s->a, s->b) == 0;
+done:
+    if (u && u != unit) PyMem_RawFree(u);
+    PyMem_RawFree(limbs);
+    PyMem_RawFree(bases);
+    PyMem_RawFree(e);
+    return holds;
+}
+
+/* dec_dh(cts, α, κ̂, τ0, τ1, q − κ, randomness=None) -> [m, None (⊥) or False (not a DH pair: the
+ * caller's general path)].  The steps of FastKHE.dec_many's α path: shape, x0, ε ∈ G; x1 = x0^α;
+ * π̂ = x0^κ̂; η = f(x0^(τ0 + δτ1)); m = ε x0^(q−κ).  With `randomness` (16 bytes per ciphertext, from a
+ * CSPRNG) and x1, π̂ ∈ G checked too, the two relations are checked for the whole batch at once
+ * (dh_batch_holds); if the batch fails, each ciphertext is checked alone, so ⊥ stays on the
+ * ciphertexts that earn it. */
 static PyObject *Group_dec_dh(Group *g, PyObject *args) {
     PyObject *cts, *ko[5];
-    if (!PyArg_ParseTuple(args, "OOOOOO", &cts, &ko[0], &ko[1], &ko[2], &ko[3], &ko[4])) return NULL;
+    Py_buffer rnd = {0};
+    int have_rnd = 0;
+    PyObject *rnd_obj = Py_None;
+    if (!PyArg_ParseTuple(args, "OOOOOO|O", &cts, &ko[0], &ko[1], &ko[2], &ko[3], &ko[4], &rnd_obj)) return NULL;
     Scratch s;
     if (!scratch_init(&s, g)) return NULL;
     Batch b = {0};
@@ -568,25 +712,47 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
     for (int i = 0; i < 5; i++) mpz_init(k[i]);
     PyObject *out = NULL;
     mpz_t *m = NULL;
-    char *state = NULL; /* 0 ⊥, 1 plaintext, 2 general path */
+    char *state = NULL; /* 0 ⊥, 1 plaintext, 2 general path, 3 candidate */
+    Py_ssize_t *cand = NULL;
+    size_t ncand = 0;
+    int batched = 0;
     for (int i = 0; i < 5; i++) if (!get_mpz_arg(g, k[i], ko[i], s.buf, "a Dec exponent")) goto done;
     if (!batch_parse(g, &b, cts, s.buf)) goto done;
+    if (rnd_obj != Py_None) {
+        if (PyObject_GetBuffer(rnd_obj, &rnd, PyBUF_SIMPLE) < 0) goto done;
+        have_rnd = 1;
+        if (rnd.len < 16 * b.n) { PyErr_SetString(PyExc_ValueError, "randomness: 16 bytes per ciphertext"); goto done; }
+    }
     m = PyMem_Malloc(sizeof(mpz_t) * (b.n ? b.n : 1));
     state = PyMem_Calloc(b.n ? b.n : 1, 1);
-    if (!m || !state) { PyErr_NoMemory(); goto done; }
+    cand = PyMem_Malloc(sizeof(Py_ssize_t) * (b.n ? b.n : 1));
+    if (!m || !state || !cand) { PyErr_NoMemory(); goto done; }
     for (Py_ssize_t i = 0; i < b.n; i++) mpz_init(m[i]);
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < b.n; i++) {
         mpz_t *x = b.x + 4 * i;
         if (!b.ok[i] || !in_group(g, x[0]) || !in_range(g, x[1]) || !in_group(g, x[2]) || !in_range(g, x[3])) continue;
-        mpz_powm(s.a, x[0], k[0], g->p);
-        if (mpz_cmp(s.a, x[1]) != 0) {
-            /* not a DH pair: the general path if the whole shape holds, else ⊥ (as fast.py) */
-            if (in_group(g, x[1]) && in_group(g, x[3])) state[i] = 2;
-            continue;
+        /* in a batch, x1 and π̂ must be in G (the test needs prime order); outside G they are ⊥ either way */
+        if (have_rnd && (!in_group(g, x[1]) || !in_group(g, x[3]))) continue;
+        state[i] = 3;
+        cand[ncand++] = i;
+    }
+    if (have_rnd && ncand >= 2)
+        batched = dh_batch_holds(g, &s, &b, cand, ncand, k[0], k[1], (const unsigned char *)rnd.buf);
+    for (size_t c = 0; c < ncand; c++) {
+        Py_ssize_t i = cand[c];
+        mpz_t *x = b.x + 4 * i;
+        state[i] = 0;
+        if (!batched) {
+            mpz_powm(s.a, x[0], k[0], g->p);
+            if (mpz_cmp(s.a, x[1]) != 0) {
+                /* not a DH pair: the general path if the whole shape holds, else ⊥ (as fast.py) */
+                if (in_group(g, x[1]) && in_group(g, x[3])) state[i] = 2;
+                continue;
+            }
+            mpz_powm(s.a, x[0], k[1], g->p);
+            if (mpz_cmp(s.a, x[3]) != 0) continue;
         }
-        mpz_powm(s.a, x[0], k[1], g->p);
-        if (mpz_cmp(s.a, x[3]) != 0) continue;
         gamma_hash(g, &s, s.b, x[0], x[1], x[2], x[3]);
         mpz_mul(s.c, s.b, k[3]); mpz_add(s.c, s.c, k[2]); mpz_mod(s.c, s.c, g->q);
         mpz_powm(s.t, x[0], s.c, g->p);
@@ -605,9 +771,12 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
         if (!item) { Py_CLEAR(out); goto done; }
         PyList_SET_ITEM(out, i, item);
     }
+    g->last_batch_held = batched;
 done:
+    if (have_rnd) PyBuffer_Release(&rnd);
     if (m) { for (Py_ssize_t i = 0; i < b.n; i++) mpz_clear(m[i]); PyMem_Free(m); }
     PyMem_Free(state);
+    PyMem_Free(cand);
     batch_free(&b);
     for (int i = 0; i < 5; i++) mpz_clear(k[i]);
     scratch_free(&s);
@@ -690,6 +859,7 @@ static PyObject *kernel_sha256(PyObject *self, PyObject *arg) {
 }
 
 static PyObject *Group_get_width(Group *g, void *closure) { return PyLong_FromSize_t(g->width); }
+static PyObject *Group_get_last_batch_held(Group *g, void *closure) { return PyBool_FromLong(g->last_batch_held); }
 
 static PyMethodDef Group_methods[] = {
     {"randomizers", (PyCFunction)Group_randomizers, METH_O, "randomizers(omegas) -> [(g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω, s̃1^ω)]"},
@@ -697,13 +867,16 @@ static PyMethodDef Group_methods[] = {
     {"enc", (PyCFunction)(void (*)(void))Group_enc, METH_FASTCALL, "enc(m, r0, r1, rs, rs_hat, rt0, omega) -> (ε, η)"},
     {"verify", (PyCFunction)Group_verify, METH_VARARGS, "verify(cts, k̃00, k̃01, k̃10, k̃11) -> [(T0, T1) or None]"},
     {"eval", (PyCFunction)(void (*)(void))Group_eval, METH_FASTCALL, "eval(prepared 6, right 6) -> ciphertext"},
-    {"dec_dh", (PyCFunction)Group_dec_dh, METH_VARARGS, "dec_dh(cts, α, κ̂, τ0, τ1, q−κ) -> [m, None or False]"},
+    {"dec_dh", (PyCFunction)Group_dec_dh, METH_VARARGS, "dec_dh(cts, α, κ̂, τ0, τ1, q−κ, randomness=None) -> [m, None or False]"},
     {"powmod_list", (PyCFunction)Group_powmod_list, METH_VARARGS, "powmod_list(xs, e) -> [x^e mod p]"},
     {"gamma", (PyCFunction)Group_gamma, METH_VARARGS, "gamma(x0, x1, ε, π̂) -> Γ mod q"},
     {"f", (PyCFunction)Group_f, METH_O, "f(z) -> 32 bytes"},
     {NULL}};
 
-static PyGetSetDef Group_getset[] = {{"width", (getter)Group_get_width, NULL, "bytes per group element", NULL}, {NULL}};
+static PyGetSetDef Group_getset[] = {
+    {"width", (getter)Group_get_width, NULL, "bytes per group element", NULL},
+    {"last_batch_held", (getter)Group_get_last_batch_held, NULL, "whether dec_dh's last batch test passed", NULL},
+    {NULL}};
 
 static PyTypeObject GroupType = {
     PyVarObject_HEAD_INIT(NULL, 0).tp_name = "khe_stage.daemon.khe._kernel.Group",
