@@ -3,20 +3,44 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 
 def run(*args):
     return subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "bench", *args], capture_output=True, text=True, check=True)
 
 
-def test_bench_json_has_every_phase_for_both_implementations():
-    r = json.loads(run("--bits", "40", "--trials", "3", "--json").stdout)
-    assert r["bits"] == 40 and r["trials"] == 3
-    for impl in ("textbook", "optimized", "optimized_no_alpha"):
+def test_bench_json_has_every_phase_for_every_implementation():
+    r = json.loads(run("--bits", "40", "--trials", "12", "--reference-trials", "2", "--json").stdout)
+    assert r["bits"] == 40 and r["trials"] == 12
+    # the reference implementations ran on 2 spread trials (0 and 6), and on every trial whose ξ
+    # (7 distinct, k mod 7) had no oracle answer yet: trials 0…6, not 7…11
+    assert r["reference_trials"] == 7
+    for impl in ("textbook", "textbook_gmpy2", "optimized", "optimized_gmpy2", "optimized_no_alpha"):
         for phase in ("enc_ms", "eval_ms", "dec_ms", "total_ms"):
             s = r[impl][phase]
             assert 0 < s["min"] <= s["median"] <= s["max"]
     assert r["optimized"]["offline_ms"]["median"] > 0
     assert "offline_ms" not in r["textbook"]
+
+
+def test_bench_reports_the_floor_and_the_kernel():
+    from khe_stage.daemon.khe import kernel
+
+    r = json.loads(run("--bits", "64", "--trials", "3", "--reference-trials", "1", "--json").stdout)
+    assert r["kernel"] == kernel.name() and r["exp_us"] > 0
+    assert r["floor_exps"] == {"plant": 4 * 84 + 7 * 14, "controller": 5 * 14 + 7 * 84}
+    for side in ("plant", "controller"):
+        o = r["optimized"][side]
+        assert o["floor_ms"] == pytest.approx(r["floor_exps"][side] * r["exp_us"] / 1e3)
+        assert o["online_ms"]["median"] > 0 and o["offline_ms"]["median"] > 0
+        assert o["per_period_over_floor"] == pytest.approx(o["per_period_ms"] / o["floor_ms"])
+    assert set(r["speedup_kernel_vs_gmpy2"]) == {"plant", "controller"}
+
+
+def test_bench_text_output_names_the_kernel_and_the_floor():
+    out = run("--bits", "48", "--trials", "2", "--reference-trials", "1")
+    assert "kernel:" in out.stderr and "floor = exps × exp_us" in out.stdout and "× floor" in out.stdout
 
 
 def test_bench_sweep_with_plot(tmp_path):

@@ -103,7 +103,8 @@ def test_bad_arguments_are_errors_not_crashes(group):
 
 @needs_kernel
 def test_batches_from_two_threads_at_once_give_the_oracles_plaintexts(keyset):
-    # The kernel releases the GIL inside a batch: two concurrent batches must not share scratch.
+    # Two threads using one key holder at once (the kernel keeps the GIL per call, and its scratch
+    # is per call): every batch still gets the oracle's plaintexts.
     pk, skd, _ = keyset
     khe = kernel.KernelKHE(pk, skd=skd)
     ms = [pow(pk.g0, k, pk.p) for k in range(2, 42)]
@@ -149,3 +150,72 @@ def test_dec_with_and_without_the_batch_test_agree(keyset):
     cts.append(T.eval_(pk, skh, cts[0], cts[1]))
     cts += [cts[2]._replace(eta=bytes(32)), cts[3]._replace(eps=pk.p - 1), None, (1, 2, 3)]
     assert batched.dec_many(cts) == single.dec_many(cts) == [T.dec(pk, skd, c) for c in cts]
+
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _build_ext(tmp_path, **env):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "setup.py", "-q", "build_ext", "--build-temp", str(tmp_path / "t"),
+                           "--build-lib", str(tmp_path / "lib")], cwd=REPO, capture_output=True, text=True,
+                          env={**os.environ, **env}, timeout=120)
+
+
+def test_a_machine_without_a_compiler_still_installs_and_says_why(tmp_path):
+    pytest.importorskip("setuptools")  # setup.py's fall-back is what is tested; pip brings setuptools
+    r = _build_ext(tmp_path, CC="false", LDSHARED="false")
+    assert r.returncode == 0, r.stderr
+    assert "the compiled KHE kernel was not built" in r.stderr and "libgmp-dev" in r.stderr
+    assert not list((tmp_path / "lib").rglob("_kernel*.so"))
+    # ... unless the build was asked to be required
+    r = _build_ext(tmp_path, CC="false", LDSHARED="false", KHE_STAGE_REQUIRE_KERNEL="1")
+    assert r.returncode != 0
+
+
+def _python(code, **env):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, **env}, timeout=60)
+
+
+def test_without_the_kernel_the_pure_path_runs_and_is_named():
+    code = (
+        "import sys; sys.modules['khe_stage.daemon.khe._kernel'] = None\n"  # as if it had not been built
+        "from khe_stage.daemon.khe import kernel, textbook as T\n"
+        "pk, skd, skh = T.gen(64)\n"
+        "k = kernel.make(pk, skd=skd)\n"
+        "m = pow(pk.g0, 5, pk.p)\n"
+        "assert k.dec(T.enc(pk, m)) == m\n"
+        "print(type(k).__name__, '|', kernel.name())\n"
+    )
+    r = _python(code)
+    assert r.returncode == 0, r.stderr
+    impl, name = (s.strip() for s in r.stdout.split("|"))
+    assert impl == "FastKHE" and name.startswith("gmpy2 (compiled kernel not built")
+
+
+@needs_kernel
+def test_the_pure_path_can_be_forced():
+    r = _python("from khe_stage.daemon.khe import kernel, textbook as T\n"
+                "pk, skd, skh = T.gen(64)\n"
+                "print(type(kernel.make(pk, skd=skd)).__name__, '|', kernel.name())", KHE_STAGE_KERNEL="gmpy2")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("|")[0].strip() == "FastKHE" and "KHE_STAGE_KERNEL=gmpy2" in r.stdout
+
+
+def test_the_daemon_names_its_kernel_at_start_up(tmp_path, keyset, caplog):
+    import logging
+
+    from helpers import write_config
+    from khe_stage.daemon.ops import config
+    from khe_stage.daemon.plant.service import make_plant_loop
+
+    cfg = write_config(tmp_path, keyset=keyset)
+    with caplog.at_level(logging.INFO, logger="khe_stage.daemon"):
+        loop, _ = make_plant_loop(config.load(cfg))
+    assert f"KHE kernel: {kernel.name()}" in caplog.text
+    assert type(loop.crypto.khe).__name__ == ("KernelKHE" if kernel.compiled_available() and not kernel.FORCED_PURE else "FastKHE")

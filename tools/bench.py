@@ -26,9 +26,10 @@ at this key length, batched as the optimised path batches (gmpy2.powmod_base_lis
 bases), timed in the same trials.  Cleverness (fixed-base tables) can go below it.
 
 Every trial's Dec+ result is compared with the textbook oracle's for the same ξ; a benchmark of a
-wrong answer raises.  The oracle is slow, so it is timed on ``oracle_trials`` trials only (spread
-evenly); its results for the 7 distinct ξ of the trial loop are computed once and checked against
-every trial.  Ratios are of medians within one run (the machine is shared; compare ratios).
+wrong answer raises.  `optimized` runs on every trial; the reference implementations (textbook,
+textbook_gmpy2, optimized_gmpy2, optimized_no_alpha) are slow and run, interleaved with it, on
+``--reference-trials`` trials spread evenly (default 50), plus any trial whose ξ (7 distinct
+values) has no oracle answer yet.  Ratios are of medians within one run (the machine is shared).
 """
 from __future__ import annotations
 
@@ -135,10 +136,12 @@ def gains_for(q: int) -> tuple[int, int]:
     raise ep.OverflowRisk(f"no quantization gain fits a {q.bit_length() + 1}-bit key")
 
 
-def bench_bits(bits: int, trials: int, progress=None, oracle_trials: int | None = None) -> dict:
-    """One key length: every implementation, interleaved trial by trial; the oracle on
-    ``oracle_trials`` of them (default: all)."""
-    oracle_trials = trials if oracle_trials is None else max(1, min(trials, oracle_trials))
+def bench_bits(bits: int, trials: int, progress=None, reference_trials: int | None = None) -> dict:
+    """One key length, trial by trial: `optimized` (the kernel in use) on every trial; the
+    reference implementations (the textbook oracle, its gmpy2 twin, the pure and the α-less
+    optimised paths) interleaved with it on ``reference_trials`` trials spread evenly (default:
+    all), and wherever a trial's ξ has no oracle answer yet."""
+    reference_trials = trials if reference_trials is None else max(1, min(trials, reference_trials))
     pk, skd, skh = khe_textbook.gen(bits)
     gamma_phi, gamma_xi = gains_for(pk.q)
     enc_phi = ep.encrypt_matrix(pk, PAPER_PHI, gamma_phi)
@@ -155,23 +158,25 @@ def bench_bits(bits: int, trials: int, progress=None, oracle_trials: int | None 
     for plant, engine in sides.values():
         plant.refill()
         engine.refill()
-    # The oracle's answer for each distinct ξ of the trial loop, once (checked against every trial).
-    oracle = {k: ep.dec_plus_textbook(pk, skd, ep.eval_product_textbook(
-        pk, skh, enc_phi.cts, [tuple(khe_textbook.enc(pk, m) for m in pair) for pair in ep.encode_vector(_xi_for_trial(k), gamma_xi, pk.p)]),
-        gamma_psi).values for k in range(7)}
+    oracle: dict[int, list] = {}  # the oracle's Dec+ values for each of the 7 distinct ξ of the loop
     exp_bases = [mpz(pow(pk.g0, secrets.randbelow(pk.q - 1) + 1, pk.p)) for _ in range(N_PRODUCTS)]
-    oracle_every = trials / oracle_trials
+    every = trials / reference_trials
     names = ("textbook", "textbook_gmpy2") + tuple(sides)
     samples = {name: {} for name in names}
     exp_s = []
-    next_oracle = 0.0
+    next_reference = 0.0
     for k in range(trials):
         xi = _xi_for_trial(k)
-        runs = {name: _optimized_trial(plant, engine, xi) for name, (plant, engine) in sides.items()}
-        if k >= next_oracle:
-            next_oracle += oracle_every
+        reference = k >= next_reference or k % 7 not in oracle
+        if k >= next_reference:
+            next_reference += every
+        runs = {"optimized": _optimized_trial(*sides["optimized"], xi)}
+        if reference:
+            for name in ("optimized_gmpy2", "optimized_no_alpha"):
+                runs[name] = _optimized_trial(*sides[name], xi)
             runs["textbook"] = _textbook_trial(pk, skd, skh, enc_phi.cts, xi, gamma_xi, gamma_psi)
             runs["textbook_gmpy2"] = _textbook_trial(pkm, skdm, skhm, enc_phi_m, xi, gamma_xi, gamma_psi)
+            oracle.setdefault(k % 7, runs["textbook"][1].values)
         exp_s.append(_exp_trial(exp_bases, pkm.q, pkm.p))
         for name, (t, res) in runs.items():
             if res.values != oracle[k % 7] or res.bottoms:  # a benchmark of a wrong answer is worthless
@@ -182,7 +187,7 @@ def bench_bits(bits: int, trials: int, progress=None, oracle_trials: int | None 
         if progress and (k + 1) % max(1, trials // 10) == 0:
             progress(f"  {bits} bits: {k + 1}/{trials} trials")
     exp_us = 1e6 * statistics.median(exp_s)
-    out = {"bits": bits, "trials": trials, "oracle_trials": len(samples["textbook"]["total_ms"]),
+    out = {"bits": bits, "trials": trials, "reference_trials": len(samples["textbook"]["total_ms"]),
            "gamma_phi": gamma_phi, "gamma_xi": gamma_xi, "kernel": kernel.name(),
            "exp_us": exp_us, "floor_exps": dict(FLOOR_EXPS), "floor": FLOOR_TEXT}
     for name, s in samples.items():
@@ -256,7 +261,7 @@ def plot(results: list[dict], path: str) -> None:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     r0 = results[0]
-    fig.suptitle(f"Markers: medians of {r0['trials']} trials (textbook: {r0['oracle_trials']}), bars min–max. "
+    fig.suptitle(f"Markers: medians of {r0['trials']} trials (reference implementations: {r0['reference_trials']}), bars min–max. "
                  "Optimised includes its offline work\n(randomizers and Φ-side products made in idle time for the next "
                  "period). Floor: full-length exponentiations × measured exp time.", fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
@@ -266,8 +271,8 @@ def plot(results: list[dict], path: str) -> None:
 def add_arguments(p) -> None:
     p.add_argument("--bits", default="120", help="a key length or a range start:stop:step (e.g. 40:200:20)")
     p.add_argument("--trials", type=int, default=1000)
-    p.add_argument("--oracle-trials", type=int, default=50,
-                   help="how many of the trials also time the (slow) textbook oracle (default 50)")
+    p.add_argument("--reference-trials", type=int, default=50,
+                   help="how many of the trials also run the reference implementations, the textbook oracle among them (default 50)")
     p.add_argument("--json", action="store_true", help="print one JSON object (a list for a range)")
     p.add_argument("--plot", help="draw the four panels to this PNG file (needs matplotlib)")
 
@@ -280,7 +285,7 @@ def main(args) -> int:
     for bits in bit_list:
         if progress:
             progress(f"key length {bits} bits ({len(results) + 1}/{len(bit_list)})")
-        results.append(bench_bits(bits, args.trials, progress, args.oracle_trials))
+        results.append(bench_bits(bits, args.trials, progress, args.reference_trials))
     if args.plot:
         plot(results, args.plot)
     if args.json:

@@ -2,7 +2,10 @@
  *
  * It computes exactly what khe/fast.py computes (tests/test_kernel.py proves both equal to the
  * textbook oracle), with three changes of *where*, never of *what*:
- *   - numbers live in GMP's mpz_t for a whole batch, and the GIL is released while it runs;
+ *   - numbers live in GMP's mpz_t for a whole batch.  The GIL is *kept* while a batch runs: the
+ *     loop's thread is the one that matters, and a released GIL lets a helper thread (the log
+ *     writer, the metrics server) take it, so that the loop waits for it back when the batch ends
+ *     (measured: the loop's Dec+ ran 1.6× slower than the same batches in a benchmark);
  *   - SHA-256 (for Γ and f) runs here, on the same fixed-width big-endian bytes;
  *   - the six public bases g0, g1, s, ŝ, s̃0, s̃1 have fixed-base tables, so g^ω costs about
  *     ⌈|q|/w⌉ multiplications instead of a full exponentiation.
@@ -451,10 +454,8 @@ static PyObject *Group_randomizers(Group *g, PyObject *omegas) {
         if (!get_mpz_arg(g, w[i], PySequence_Fast_GET_ITEM(fast, i), buf, "ω")) goto fail;
         mpz_mod(w[i], w[i], g->q);
     }
-    Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < n; i++)
         for (int k = 0; k < NBASES; k++) fixed_base_pow(g, &s, &g->fb[k], r[NBASES * i + k], w[i]);
-    Py_END_ALLOW_THREADS
     out = PyList_New(n);
     if (!out) goto fail;
     for (Py_ssize_t i = 0; i < n; i++) {
@@ -541,7 +542,6 @@ static PyObject *Group_verify(Group *g, PyObject *args) {
     good = PyMem_Calloc(b.n ? b.n : 1, 1);
     if (!t || !good) { PyErr_NoMemory(); goto done; }
     for (Py_ssize_t i = 0; i < 2 * b.n; i++) mpz_init(t[i]);
-    Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < b.n; i++) {
         mpz_t *x = b.x + 4 * i;
         if (!b.ok[i] || !in_group(g, x[0]) || !in_group(g, x[1]) || !in_group(g, x[2]) || !in_group(g, x[3])) continue;
@@ -556,7 +556,6 @@ static PyObject *Group_verify(Group *g, PyObject *args) {
         f_hash(g, &s, eta, s.a);
         good[i] = equal32(eta, b.eta + 32 * i);
     }
-    Py_END_ALLOW_THREADS
     out = PyList_New(b.n);
     if (!out) goto done;
     for (Py_ssize_t i = 0; i < b.n; i++) {
@@ -728,7 +727,6 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
     cand = PyMem_Malloc(sizeof(Py_ssize_t) * (b.n ? b.n : 1));
     if (!m || !state || !cand) { PyErr_NoMemory(); goto done; }
     for (Py_ssize_t i = 0; i < b.n; i++) mpz_init(m[i]);
-    Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < b.n; i++) {
         mpz_t *x = b.x + 4 * i;
         if (!b.ok[i] || !in_group(g, x[0]) || !in_range(g, x[1]) || !in_group(g, x[2]) || !in_range(g, x[3])) continue;
@@ -763,7 +761,6 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
         mpz_mul(m[i], x[2], s.a); mpz_mod(m[i], m[i], g->p);
         state[i] = 1;
     }
-    Py_END_ALLOW_THREADS
     out = PyList_New(b.n);
     if (!out) goto done;
     for (Py_ssize_t i = 0; i < b.n; i++) {
@@ -798,9 +795,7 @@ static PyObject *Group_powmod_list(Group *g, PyObject *args) {
     for (Py_ssize_t i = 0; i < n; i++) mpz_init(v[i]);
     if (!get_mpz_arg(g, s.a, eo, s.buf, "e")) goto done;
     for (Py_ssize_t i = 0; i < n; i++) if (!get_mpz_arg(g, v[i], PySequence_Fast_GET_ITEM(fast, i), s.buf, "x")) goto done;
-    Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < n; i++) mpz_powm(v[i], v[i], s.a, g->p);
-    Py_END_ALLOW_THREADS
     out = PyList_New(n);
     if (!out) goto done;
     for (Py_ssize_t i = 0; i < n; i++) {

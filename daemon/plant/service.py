@@ -29,6 +29,10 @@ def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, drive
     bounds = config.xi_bounds(cfg)
     used = encrypted_product.check_overflow(pk.q, design.Phi.tolist(), cfg["crypto"]["gamma_phi"], cfg["crypto"]["gamma_xi"], bounds)
     log.info("overflow check passed: the largest product uses %.3g of q", used)
+    from khe_stage.daemon.khe import kernel
+
+    # Which arithmetic runs the loop: a stage PC without a compiler runs the pure path, and says so.
+    log.info("KHE kernel: %s", kernel.name())
     # The controller's Enc(Φ̄): its digest and γ go into HELLO, so that a plant never runs against a
     # controller serving another encoding (protocol.Hello); and the consistency check pins it.
     try:
