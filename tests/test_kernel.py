@@ -122,36 +122,6 @@ def test_batches_from_two_threads_at_once_give_the_oracles_plaintexts(keyset):
     assert all(r == ms for rs in results for r in rs)
 
 
-@needs_kernel
-def test_dec_batch_test_passes_honest_batches_and_catches_one_wrong_relation(keyset):
-    pk, skd, _ = keyset
-    khe = kernel.KernelKHE(pk, skd=skd)
-    ms = [pow(pk.g0, k, pk.p) for k in range(2, 30)]
-    honest = [T.enc(pk, m) for m in ms]
-    assert khe.dec_many(honest) == ms and khe._group.last_batch_held
-    lam = pow(pk.g0, 7, pk.p)  # in G, so membership alone cannot catch it
-    for where in (0, 13, len(honest) - 1):
-        for field in ("x1", "pi_hat"):
-            bad = list(honest)
-            bad[where] = bad[where]._replace(**{field: getattr(bad[where], field) * lam % pk.p})
-            got = khe.dec_many(bad)
-            assert not khe._group.last_batch_held  # the batch test saw it ...
-            # ... and the one-by-one pass put ⊥ exactly there, as the oracle does
-            assert got == [T.dec(pk, skd, c) for c in bad]
-            assert [i for i, v in enumerate(got) if v is BOTTOM] == [where]
-
-
-@needs_kernel
-def test_dec_with_and_without_the_batch_test_agree(keyset):
-    pk, skd, skh = keyset
-    batched, single = kernel.KernelKHE(pk, skd=skd), kernel.KernelKHE(pk, skd=skd)
-    single.batch_verify = False
-    cts = [T.enc(pk, pow(pk.g0, k, pk.p)) for k in range(2, 12)]
-    cts.append(T.eval_(pk, skh, cts[0], cts[1]))
-    cts += [cts[2]._replace(eta=bytes(32)), cts[3]._replace(eps=pk.p - 1), None, (1, 2, 3)]
-    assert batched.dec_many(cts) == single.dec_many(cts) == [T.dec(pk, skd, c) for c in cts]
-
-
 REPO = Path(__file__).resolve().parent.parent
 
 

@@ -2,10 +2,10 @@
  *
  * It computes exactly what khe/fast.py computes (tests/test_kernel.py proves both equal to the
  * textbook oracle), with three changes of *where*, never of *what*:
- *   - numbers live in GMP's mpz_t for a whole batch.  The GIL is *kept* while a batch runs: the
- *     loop's thread is the one that matters, and a released GIL lets a helper thread (the log
- *     writer, the metrics server) take it, so that the loop waits for it back when the batch ends
- *     (measured: the loop's Dec+ ran 1.6× slower than the same batches in a benchmark);
+ *   - numbers live in GMP's mpz_t for a whole batch.  The GIL is kept while a batch runs (a
+ *     batch is at most a few milliseconds): the loop's thread is the one that matters, and a
+ *     released GIL would let a helper thread (log writer, metrics server) take it and make the
+ *     loop wait for it back.  Releasing it made no measurable difference here either way;
  *   - SHA-256 (for Γ and f) runs here, on the same fixed-width big-endian bytes;
  *   - the six public bases g0, g1, s, ŝ, s̃0, s̃1 have fixed-base tables, so g^ω costs about
  *     ⌈|q|/w⌉ multiplications instead of a full exponentiation.
@@ -187,7 +187,6 @@ typedef struct {
     unsigned char *gamma_domain, *f_domain;
     size_t gamma_len, f_len;
     int have_bases, have_numbers;
-    int last_batch_held; /* whether dec_dh's last batch passed the batch test (for tests and bench) */
     Mont mont;
     FixedBase fb[NBASES];
 } Group;
@@ -613,97 +612,18 @@ done:
     return out;
 }
 
-/* ---- batch verification of Dec's two fixed-exponent relations ------------------------------ */
-/* The small-exponent test (Bellare, Garay and Rabin 1998) in G, of prime order q: for ciphertexts
- * with x0, x1, π̂ ∈ G and independent uniform 64-bit r_i, s_i,
- *     ∏ x1_i^r_i · π̂_i^s_i  =  (∏ x0_i^r_i)^α · (∏ x0_i^s_i)^κ̂
- * holds for every batch in which x1_i = x0_i^α and π̂_i = x0_i^κ̂ for all i, and for any other batch
- * with probability at most max(2^−64, 1/q).  Cost: about 4·64·n/2 multiplications and two
- * exponentiations, against 2n exponentiations checked one by one. */
-#define BATCH_EXPONENT_BITS 64
-
-/* acc = ∏ bases[i]^e[i] (Montgomery form in and out; 64-bit exponents; Straus, one bit at a time). */
-static void multi_exp64(const Mont *m, mp_limb_t *acc, mp_limb_t *const *bases, const uint64_t *e, size_t n,
-                        const mp_limb_t *mont_one, mp_limb_t *t) {
-    int started = 0;
-    for (int bit = BATCH_EXPONENT_BITS - 1; bit >= 0; bit--) {
-        if (started) mont_mul(m, acc, acc, acc, t);
-        for (size_t i = 0; i < n; i++) {
-            if (!(e[i] >> bit & 1)) continue;
-            if (started) mont_mul(m, acc, acc, bases[i], t);
-            else { mpn_copyi(acc, bases[i], m->n); started = 1; }
-        }
-    }
-    if (!started) mpn_copyi(acc, mont_one, m->n);
-}
-
-static uint64_t load64(const unsigned char *b) {
-    uint64_t v = 0;
-    for (int i = 0; i < 8; i++) v = v << 8 | b[i];
-    return v;
-}
-
-/* 1 if the batch `idx` (ciphertexts of b, all four elements in G) passes the test above. */
-static int dh_batch_holds(Group *g, Scratch *s, Batch *b, const Py_ssize_t *idx, size_t n, const mpz_t alpha,
-                          const mpz_t kappa_hat, const unsigned char *randomness) {
-    const Mont *m = &g->mont;
-    mp_size_t nl = m->n;
-    int holds = 0;
-    mp_limb_t *limbs = PyMem_RawMalloc(sizeof(mp_limb_t) * nl * (3 * n + 5) + 1);
-    mp_limb_t **bases = PyMem_RawMalloc(sizeof(mp_limb_t *) * 2 * n);
-    uint64_t *e = PyMem_RawMalloc(sizeof(uint64_t) * 4 * n); /* [r0 s0 r1 s1 …], then [r…], then [s…] */
-    mp_limb_t unit[64], *u = nl <= 64 ? unit : PyMem_RawMalloc(sizeof(mp_limb_t) * nl);
-    if (!limbs || !bases || !e || !u) goto done; /* no memory: report "fails", so the caller checks one by one */
-    mp_limb_t *x0 = limbs, *x1p = limbs + nl * n, *acc = limbs + 3 * nl * n, *one = acc + nl, *t = one + nl;
-    memset(u, 0, sizeof(mp_limb_t) * nl);
-    u[0] = 1;
-    mpz_set_ui(s->a, 1);
-    mont_from_mpz(m, one, s->a, g->p, 1);
-    for (size_t k = 0; k < n; k++) {
-        mpz_t *x = b->x + 4 * idx[k];
-        mont_from_mpz(m, x0 + nl * k, x[0], g->p, 1);
-        mont_from_mpz(m, x1p + nl * (2 * k), x[1], g->p, 1);
-        mont_from_mpz(m, x1p + nl * (2 * k + 1), x[3], g->p, 1);
-        bases[2 * k] = x1p + nl * (2 * k);
-        bases[2 * k + 1] = x1p + nl * (2 * k + 1);
-        e[2 * k] = e[2 * n + k] = load64(randomness + 16 * k);          /* r_k */
-        e[2 * k + 1] = e[3 * n + k] = load64(randomness + 16 * k + 8);  /* s_k */
-    }
-    multi_exp64(m, acc, bases, e, 2 * n, one, t); /* ∏ x1^r π̂^s */
-    mont_mul(m, acc, acc, u, t);
-    mpz_import(s->a, (size_t)nl, -1, sizeof(mp_limb_t), 0, 0, acc);
-    for (size_t k = 0; k < n; k++) bases[k] = x0 + nl * k;
-    multi_exp64(m, acc, bases, e + 2 * n, n, one, t); /* A = ∏ x0^r */
-    mont_mul(m, acc, acc, u, t);
-    mpz_import(s->b, (size_t)nl, -1, sizeof(mp_limb_t), 0, 0, acc);
-    multi_exp64(m, acc, bases, e + 3 * n, n, one, t); /* B = ∏ x0^s */
-    mont_mul(m, acc, acc, u, t);
-    mpz_import(s->c, (size_t)nl, -1, sizeof(mp_limb_t), 0, 0, acc);
-    mpz_powm(s->b, s->b, alpha, g->p);
-    mpz_powm(s->c, s->c, kappa_hat, g->p);
-    mpz_mul(s->b, s->b, s->c);
-    mpz_mod(s->b, s->b, g->p);
-    holds = mpz_cmp(s->a, s->b) == 0;
-done:
-    if (u && u != unit) PyMem_RawFree(u);
-    PyMem_RawFree(limbs);
-    PyMem_RawFree(bases);
-    PyMem_RawFree(e);
-    return holds;
-}
-
-/* dec_dh(cts, α, κ̂, τ0, τ1, q − κ, randomness=None) -> [m, None (⊥) or False (not a DH pair: the
- * caller's general path)].  The steps of FastKHE.dec_many's α path: shape, x0, ε ∈ G; x1 = x0^α;
- * π̂ = x0^κ̂; η = f(x0^(τ0 + δτ1)); m = ε x0^(q−κ).  With `randomness` (16 bytes per ciphertext, from a
- * CSPRNG) and x1, π̂ ∈ G checked too, the two relations are checked for the whole batch at once
- * (dh_batch_holds); if the batch fails, each ciphertext is checked alone, so ⊥ stays on the
- * ciphertexts that earn it. */
+/* dec_dh(cts, α, κ̂, τ0, τ1, q − κ) -> [m, None (⊥) or False (not a DH pair: the caller's general path)].
+ * The same steps as FastKHE.dec_many's α path: shape, x0, ε ∈ G; x1 = x0^α; π̂ = x0^κ̂;
+ * η = f(x0^(τ0 + δτ1)); m = ε x0^(q−κ).
+ *
+ * Weighed and dropped: checking x1 = x0^α and π̂ = x0^κ̂ for a whole batch by the small-exponent
+ * test (64-bit random exponents, Montgomery multi-exponentiation) instead of two exponentiations
+ * per ciphertext.  Measured here it was slower at 120 bits (24.0 against 19.9 µs per ciphertext in
+ * the loop's 12-ciphertext parts) and no faster at 200 (67.6 against 65.5): the multi-exponentiation
+ * and the two extra Legendre symbols it needs cost about what they save. */
 static PyObject *Group_dec_dh(Group *g, PyObject *args) {
     PyObject *cts, *ko[5];
-    Py_buffer rnd = {0};
-    int have_rnd = 0;
-    PyObject *rnd_obj = Py_None;
-    if (!PyArg_ParseTuple(args, "OOOOOO|O", &cts, &ko[0], &ko[1], &ko[2], &ko[3], &ko[4], &rnd_obj)) return NULL;
+    if (!PyArg_ParseTuple(args, "OOOOOO", &cts, &ko[0], &ko[1], &ko[2], &ko[3], &ko[4])) return NULL;
     Scratch s;
     if (!scratch_init(&s, g)) return NULL;
     Batch b = {0};
@@ -711,46 +631,24 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
     for (int i = 0; i < 5; i++) mpz_init(k[i]);
     PyObject *out = NULL;
     mpz_t *m = NULL;
-    char *state = NULL; /* 0 ⊥, 1 plaintext, 2 general path, 3 candidate */
-    Py_ssize_t *cand = NULL;
-    size_t ncand = 0;
-    int batched = 0;
+    char *state = NULL; /* 0 ⊥, 1 plaintext, 2 general path */
     for (int i = 0; i < 5; i++) if (!get_mpz_arg(g, k[i], ko[i], s.buf, "a Dec exponent")) goto done;
     if (!batch_parse(g, &b, cts, s.buf)) goto done;
-    if (rnd_obj != Py_None) {
-        if (PyObject_GetBuffer(rnd_obj, &rnd, PyBUF_SIMPLE) < 0) goto done;
-        have_rnd = 1;
-        if (rnd.len < 16 * b.n) { PyErr_SetString(PyExc_ValueError, "randomness: 16 bytes per ciphertext"); goto done; }
-    }
     m = PyMem_Malloc(sizeof(mpz_t) * (b.n ? b.n : 1));
     state = PyMem_Calloc(b.n ? b.n : 1, 1);
-    cand = PyMem_Malloc(sizeof(Py_ssize_t) * (b.n ? b.n : 1));
-    if (!m || !state || !cand) { PyErr_NoMemory(); goto done; }
+    if (!m || !state) { PyErr_NoMemory(); goto done; }
     for (Py_ssize_t i = 0; i < b.n; i++) mpz_init(m[i]);
     for (Py_ssize_t i = 0; i < b.n; i++) {
         mpz_t *x = b.x + 4 * i;
         if (!b.ok[i] || !in_group(g, x[0]) || !in_range(g, x[1]) || !in_group(g, x[2]) || !in_range(g, x[3])) continue;
-        /* in a batch, x1 and π̂ must be in G (the test needs prime order); outside G they are ⊥ either way */
-        if (have_rnd && (!in_group(g, x[1]) || !in_group(g, x[3]))) continue;
-        state[i] = 3;
-        cand[ncand++] = i;
-    }
-    if (have_rnd && ncand >= 2)
-        batched = dh_batch_holds(g, &s, &b, cand, ncand, k[0], k[1], (const unsigned char *)rnd.buf);
-    for (size_t c = 0; c < ncand; c++) {
-        Py_ssize_t i = cand[c];
-        mpz_t *x = b.x + 4 * i;
-        state[i] = 0;
-        if (!batched) {
-            mpz_powm(s.a, x[0], k[0], g->p);
-            if (mpz_cmp(s.a, x[1]) != 0) {
-                /* not a DH pair: the general path if the whole shape holds, else ⊥ (as fast.py) */
-                if (in_group(g, x[1]) && in_group(g, x[3])) state[i] = 2;
-                continue;
-            }
-            mpz_powm(s.a, x[0], k[1], g->p);
-            if (mpz_cmp(s.a, x[3]) != 0) continue;
+        mpz_powm(s.a, x[0], k[0], g->p);
+        if (mpz_cmp(s.a, x[1]) != 0) {
+            /* not a DH pair: the general path if the whole shape holds, else ⊥ (as fast.py) */
+            if (in_group(g, x[1]) && in_group(g, x[3])) state[i] = 2;
+            continue;
         }
+        mpz_powm(s.a, x[0], k[1], g->p);
+        if (mpz_cmp(s.a, x[3]) != 0) continue;
         gamma_hash(g, &s, s.b, x[0], x[1], x[2], x[3]);
         mpz_mul(s.c, s.b, k[3]); mpz_add(s.c, s.c, k[2]); mpz_mod(s.c, s.c, g->q);
         mpz_powm(s.t, x[0], s.c, g->p);
@@ -768,12 +666,9 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
         if (!item) { Py_CLEAR(out); goto done; }
         PyList_SET_ITEM(out, i, item);
     }
-    g->last_batch_held = batched;
 done:
-    if (have_rnd) PyBuffer_Release(&rnd);
     if (m) { for (Py_ssize_t i = 0; i < b.n; i++) mpz_clear(m[i]); PyMem_Free(m); }
     PyMem_Free(state);
-    PyMem_Free(cand);
     batch_free(&b);
     for (int i = 0; i < 5; i++) mpz_clear(k[i]);
     scratch_free(&s);
@@ -854,7 +749,6 @@ static PyObject *kernel_sha256(PyObject *self, PyObject *arg) {
 }
 
 static PyObject *Group_get_width(Group *g, void *closure) { return PyLong_FromSize_t(g->width); }
-static PyObject *Group_get_last_batch_held(Group *g, void *closure) { return PyBool_FromLong(g->last_batch_held); }
 
 static PyMethodDef Group_methods[] = {
     {"randomizers", (PyCFunction)Group_randomizers, METH_O, "randomizers(omegas) -> [(g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω, s̃1^ω)]"},
@@ -862,7 +756,7 @@ static PyMethodDef Group_methods[] = {
     {"enc", (PyCFunction)(void (*)(void))Group_enc, METH_FASTCALL, "enc(m, r0, r1, rs, rs_hat, rt0, omega) -> (ε, η)"},
     {"verify", (PyCFunction)Group_verify, METH_VARARGS, "verify(cts, k̃00, k̃01, k̃10, k̃11) -> [(T0, T1) or None]"},
     {"eval", (PyCFunction)(void (*)(void))Group_eval, METH_FASTCALL, "eval(prepared 6, right 6) -> ciphertext"},
-    {"dec_dh", (PyCFunction)Group_dec_dh, METH_VARARGS, "dec_dh(cts, α, κ̂, τ0, τ1, q−κ, randomness=None) -> [m, None or False]"},
+    {"dec_dh", (PyCFunction)Group_dec_dh, METH_VARARGS, "dec_dh(cts, α, κ̂, τ0, τ1, q−κ) -> [m, None or False]"},
     {"powmod_list", (PyCFunction)Group_powmod_list, METH_VARARGS, "powmod_list(xs, e) -> [x^e mod p]"},
     {"gamma", (PyCFunction)Group_gamma, METH_VARARGS, "gamma(x0, x1, ε, π̂) -> Γ mod q"},
     {"f", (PyCFunction)Group_f, METH_O, "f(z) -> 32 bytes"},
@@ -870,7 +764,6 @@ static PyMethodDef Group_methods[] = {
 
 static PyGetSetDef Group_getset[] = {
     {"width", (getter)Group_get_width, NULL, "bytes per group element", NULL},
-    {"last_batch_held", (getter)Group_get_last_batch_held, NULL, "whether dec_dh's last batch test passed", NULL},
     {NULL}};
 
 static PyTypeObject GroupType = {

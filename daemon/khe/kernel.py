@@ -10,13 +10,6 @@ equality test on both against the textbook oracle).  Two things differ in *how*:
 - the randomizers come from fixed-base tables of g0, g1, s, ŝ, s̃0, s̃1 (``window`` bits per
   row: |q|/w multiplications per power, no squarings), and Enc's tag power (s̃1^ω)^δ is
   s̃1^(ωδ mod q) from the same table, so Enc costs no general exponentiation at all;
-- Dec checks x1 = x0^α and π̂ = x0^κ̂ for a whole batch at once, by the small-exponent test
-  (random 64-bit r_i, s_i: ∏ x1_i^r_i π̂_i^s_i = (∏ x0_i^r_i)^α (∏ x0_i^s_i)^κ̂, with every
-  element's membership in G checked one by one).  A batch with any wrong relation passes with
-  probability at most max(2^−64, 1/q) (2^−64 for keys above 65 bits); a batch that fails is
-  checked ciphertext by ciphertext, so ⊥ lands exactly where the oracle puts it.  So Dec equals
-  the oracle except with that probability per batch; Enc and Eval, whose ω can be injected, stay
-  byte-identical.  ``batch_verify = False`` turns it off;
 - numbers are Python ints (the C side converts them to its own GMP's numbers; gmpy2's wheels
   carry another GMP, and the two never share a number).
 
@@ -73,7 +66,6 @@ class KernelKHE(FastKHE):
     """FastKHE with the loops in C (`_kernel.Group`); same interface, Python-int values."""
 
     kernel = "c-gmp"
-    batch_verify = True  # Dec's DH and π̂ checks as one small-exponent test per batch (see module doc)
 
     def __init__(self, pk: PublicKey, skh: HomomorphicKey | None = None, skd: DecryptionKey | None = None,
                  window: int = WINDOW_BITS):
@@ -138,8 +130,7 @@ class KernelKHE(FastKHE):
         if self._alpha is None:
             return [v if v is BOTTOM else int(v) for v in super().dec_many(cts)]
         cts = list(cts)
-        randomness = secrets.token_bytes(16 * len(cts)) if self.batch_verify else None
-        res = self._group.dec_dh(cts, *self._dec_exponents, randomness)
+        res = self._group.dec_dh(cts, *self._dec_exponents)
         out = [BOTTOM if r is None or r is False else r for r in res]
         general = [i for i, r in enumerate(res) if r is False]
         if general:  # not a DH pair (only an insider makes one): the paper's formulas, as FastKHE
