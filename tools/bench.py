@@ -28,7 +28,7 @@ bases), timed in the same trials.  Cleverness (fixed-base tables) can go below i
 Every trial's Dec+ result is compared with the textbook oracle's for the same ξ; a benchmark of a
 wrong answer raises.  `optimized` runs on every trial; the reference implementations (textbook,
 textbook_gmpy2, optimized_gmpy2, optimized_no_alpha) are slow and run, interleaved with it, on
-``--reference-trials`` trials spread evenly (default 50), plus any trial whose ξ (7 distinct
+``--reference-trials`` trials spread evenly (default 20), plus any trial whose ξ (7 distinct
 values) has no oracle answer yet.  Ratios are of medians within one run (the machine is shared).
 """
 from __future__ import annotations
@@ -271,8 +271,8 @@ def plot(results: list[dict], path: str) -> None:
 def add_arguments(p) -> None:
     p.add_argument("--bits", default="120", help="a key length or a range start:stop:step (e.g. 40:200:20)")
     p.add_argument("--trials", type=int, default=1000)
-    p.add_argument("--reference-trials", type=int, default=50,
-                   help="how many of the trials also run the reference implementations, the textbook oracle among them (default 50)")
+    p.add_argument("--reference-trials", type=int, default=20,
+                   help="how many of the trials also run the reference implementations, the textbook oracle among them (default 20; at least the first 7, one per distinct ξ)")
     p.add_argument("--json", action="store_true", help="print one JSON object (a list for a range)")
     p.add_argument("--plot", help="draw the four panels to this PNG file (needs matplotlib)")
 
