@@ -189,3 +189,34 @@ def test_the_daemon_names_its_kernel_at_start_up(tmp_path, keyset, caplog):
         loop, _ = make_plant_loop(config.load(cfg))
     assert f"KHE kernel: {kernel.name()}" in caplog.text
     assert type(loop.crypto.khe).__name__ == ("KernelKHE" if kernel.compiled_available() and not kernel.FORCED_PURE else "FastKHE")
+
+
+def _element_or_junk(pk):
+    big = st.integers(min_value=-(2**300), max_value=2**300)
+    near = st.sampled_from([0, 1, 2, pk.p - 1, pk.p, pk.p + 1, -1, 2 ** (8 * pk.width), 2 ** (8 * pk.width) - 1])
+    member = st.integers(min_value=1, max_value=pk.q - 1).map(lambda k: pow(pk.g0, k, pk.p))
+    return st.one_of(big, near, member, st.just(True), st.just(1.0), st.just("7"), st.none())
+
+
+@needs_kernel
+@settings(max_examples=150, deadline=None)
+@given(data=st.data())
+def test_kernel_and_pure_path_agree_on_arbitrary_ciphertexts(keyset, data):
+    # What an adversary can put on the wire, and what a buggy caller can pass: both paths, and the
+    # oracle, give the same answer for each, and neither raises.
+    from khe_stage.daemon.khe.fast import FastKHE
+
+    pk, skd, skh = keyset
+    honest = T.enc(pk, pow(pk.g0, 9, pk.p))
+    eta = st.one_of(st.binary(min_size=0, max_size=40), st.just(honest.eta), st.just(bytearray(honest.eta)), st.integers())
+    fields = st.tuples(_element_or_junk(pk), _element_or_junk(pk), _element_or_junk(pk), _element_or_junk(pk), eta)
+    mutated = st.builds(lambda i, v: honest._replace(**{("x0", "x1", "eps", "pi_hat", "eta")[i]: v}),
+                        st.integers(0, 3), _element_or_junk(pk))
+    cts = data.draw(st.lists(st.one_of(fields, mutated, st.just(honest), st.none(), st.just((1, 2))), min_size=1, max_size=6))
+    k_plant, f_plant = kernel.KernelKHE(pk, skd=skd), FastKHE(pk, skd=skd)
+    k_ctrl, f_ctrl = kernel.KernelKHE(pk, skh=skh), FastKHE(pk, skh=skh)
+    oracle = [T.dec(pk, skd, c) for c in cts]
+    assert k_plant.dec_many(cts) == f_plant.dec_many(cts) == oracle
+    kv, fv = k_ctrl.verify_many(cts), f_ctrl.verify_many(cts)
+    assert [v is BOTTOM for v in kv] == [v is BOTTOM for v in fv]
+    assert [(v.t0, v.t1) for v in kv if v is not BOTTOM] == [(v.t0, v.t1) for v in fv if v is not BOTTOM]
