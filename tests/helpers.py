@@ -1,6 +1,7 @@
 """Test helpers: configs in a temporary folder, key sets, the controller as a real process."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import yaml
@@ -77,4 +78,18 @@ def run_virtual(loop, cyclelog, seconds: float) -> dict:
     finally:
         if cyclelog is not None:
             cyclelog.close()
+    return summary
+
+
+def assert_run_completed(r, out: Path) -> dict:
+    """`khe-stage run` finished: exit 0 with verdict ok, or exit 3 (verdict invalid) for the one
+    reason a busy host gives, too many missed periods.  Returns the summary."""
+    from khe_stage.daemon.plant import verdict
+
+    summary = json.loads((out / "summary.json").read_text())
+    reasons = [x["reason"] for x in summary["verdict_reasons"]]
+    if r.returncode == 0:
+        assert summary["verdict"] == "ok" and not reasons
+    else:
+        assert r.returncode == verdict.EXIT_INVALID and reasons == ["missed_periods"], (r.returncode, reasons, r.stderr)
     return summary

@@ -3,7 +3,7 @@ import json
 import subprocess
 import sys
 
-from helpers import rows_of, write_config
+from helpers import assert_run_completed, rows_of, write_config
 
 
 def _modules_after(args: list[str]) -> set[str]:
@@ -39,7 +39,9 @@ def test_run_with_a_mitm_that_withholds_the_state_rows(tmp_path):
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "run", "--config", str(cfg), "--out", str(out),
                         "--duration", "2", "--mitm", str(rules)], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
+    summary = assert_run_completed(r, out)
+    # the withheld window's timeouts were asked for: they do not judge the run
+    assert summary["deadline_misses_by_design"] >= 25 and summary["periods_by_design"] >= 30
     rows = rows_of(out / "log.csv")
     window = [row for row in rows if 1.0 <= float(row["t_s"]) < 1.3]
     assert window and all(float(row["u_a"]) == 0.0 and row["fault"] for row in window)

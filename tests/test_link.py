@@ -263,6 +263,8 @@ def test_a_socket_is_owned_live_ones_and_regular_files_are_never_removed(tmp_pat
 
 
 def test_two_runs_of_the_same_config_at_once_do_not_collide(tmp_path, keyset):
+    from helpers import assert_run_completed
+
     cfg = write_config(tmp_path, keyset=keyset)
     runs = [subprocess.Popen([sys.executable, "-m", "khe_stage.tools.cli", "run", "--config", str(cfg), "--out", str(tmp_path / f"out{i}"),
                               "--duration", "1.5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (1, 2)]
@@ -272,8 +274,8 @@ def test_two_runs_of_the_same_config_at_once_do_not_collide(tmp_path, keyset):
     addresses = set()
     for i, r in enumerate(runs, 1):
         out, err = r.communicate(timeout=120)
-        assert r.returncode == 0, err
-        s = json.loads((tmp_path / f"out{i}" / "summary.json").read_text())
+        r.stderr = err
+        s = assert_run_completed(r, tmp_path / f"out{i}")
         assert s["cycles"] > s["zeroed_cycles"]  # it ran (two real-time runs on two cores compete for them)
         log = (tmp_path / f"out{i}" / "controller.log").read_text()
         addresses.update(re.findall(r"controller listening on (unix:\S+)", log))

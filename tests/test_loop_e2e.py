@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from helpers import rows_of, start_controller, write_config
+from helpers import assert_run_completed, rows_of, start_controller, write_config
 from khe_stage.daemon.ops import config
 from khe_stage.daemon.net import protocol
 from khe_stage.daemon.encrypted.engines import PlantCrypto
@@ -25,8 +25,7 @@ def test_clean_10_s_run_end_to_end(tmp_path):
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "run", "--config", str(cfg), "--out", str(out)],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    summary = json.loads((out / "summary.json").read_text())
+    summary = assert_run_completed(r, out)
     rows = rows_of(out / "log.csv")
     assert len(rows) == summary["cycles"] >= 700  # a skipped cycle after an overrun has no row (a slow host skips some)
     assert summary["detections"] == [] and not any("bottom" in row["fault"] for row in rows)

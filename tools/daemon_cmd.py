@@ -5,6 +5,7 @@ import logging
 
 from khe_stage.daemon.errors import UserError
 from khe_stage.daemon.ops import config
+from khe_stage.daemon.plant import verdict
 
 log = logging.getLogger("khe_stage.daemon")
 
@@ -63,7 +64,12 @@ def main(args) -> int:
         if cyclelog is not None:
             cyclelog.close()
         notifier.stopping()
+    # systemd's SIGTERM is the service's normal end: judged by the other reasons, and exit 0
+    stopped_by_service = summary.get("interrupted") == "SIGTERM"
+    if stopped_by_service:
+        verdict.judge(summary, cfg, judge_interruption=False)
     log.info("daemon done: %d cycles, %d deadline misses, %d zeroed", summary["cycles"], summary["deadline_misses"], summary["zeroed_cycles"])
+    (log.info if summary["verdict"] == "ok" else log.warning)("%s", verdict.one_line(summary))
     if args.summary:
         write_summary(args.summary, summary)
-    return 0
+    return 0 if stopped_by_service or summary["verdict"] == "ok" else verdict.EXIT_INVALID

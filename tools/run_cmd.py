@@ -7,6 +7,8 @@
     4a. with --mitm RULES.json, start `khe-stage mitm` the same way, and point the plant at it
     5. run the plant loop in this process, in real time, for reference.duration_s
     6. stop the controller (SIGTERM), and write DIR/log.csv and DIR/summary.json
+    7. judge the run (plant/verdict.py): summary.json's ``verdict`` and ``verdict_reasons``; the
+       command prints the verdict in one line and exits 3 unless it is ``ok`` (Ctrl-C included)
 
 The log is flushed and the summary written even when the run fails part-way.
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import shutil
 import socket
@@ -31,6 +34,7 @@ from khe_stage.daemon.khe import keyfiles
 from khe_stage.daemon.khe import textbook as khe_textbook
 from khe_stage.daemon.ops.cyclelog import write_summary
 from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.plant import verdict
 from khe_stage.daemon.plant.service import make_plant_loop
 
 log = logging.getLogger("khe_stage.run")
@@ -178,16 +182,19 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
         extra = ["--attack-socket", str(out / "attack.sock")]
     controller = ControllerProcess(ctl_cfg, out / "controller.log", extra)
     proxy = None
+    fault_windows = []  # where faults were asked for: their missed periods do not judge the run
     if mitm_rules:
         from khe_stage.tools.mitm import load_rules
 
-        load_rules(mitm_rules)  # a bad rules file is refused before anything starts
+        for rule in load_rules(mitm_rules):  # a bad rules file is refused before anything starts
+            fault_windows.append((rule.get("t0_s", 0.0), rule.get("t1_s", math.inf) + verdict.BY_DESIGN_MARGIN_S))
         plant_address = f"unix:{(out / 'mitm.sock').resolve()}"
         proxy = MitmProcess(ctl_cfg, plant_address, cfg["transport"]["address"], Path(mitm_rules), out / "mitm.log")
         cfg = dict(cfg, transport=dict(cfg["transport"], address=plant_address))
     duration = cfg["reference"]["duration_s"] if duration is None else duration
     summary = None
     loop = cyclelog = None
+    error = None
     try:
         controller.start()
         if proxy is not None:
@@ -202,8 +209,12 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
 
             metrics = DaemonMetrics.serve(cfg, key_bits=keyfiles.load_public_key(cfg["keys"]["public"]).bits)
         loop, cyclelog = make_plant_loop(cfg, out / "log.csv", metrics=metrics, detection=detection_policy(cfg))
+        loop.stats.fault_windows = fault_windows
         with loop.driver:
             summary = loop.run(duration)
+    except BaseException as exc:
+        error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        raise
     finally:
         if proxy is not None:
             proxy.stop()
@@ -213,9 +224,10 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
         if cyclelog is not None:
             cyclelog.close()
         if summary is None:  # a failed run still leaves what it recorded
-            summary = loop.summary(failed=True) if loop is not None else {"cycles": 0, "failed": True}
+            summary = loop.summary(failed=True, error=error) if loop is not None else {"cycles": 0, "failed": True, "error": error}
         summary["controller_exit_code"] = rc
         summary["config"] = cfg.get("_source")
+        verdict.judge(summary, cfg)
         write_summary(out / "summary.json", summary)
     return summary
 
@@ -227,4 +239,5 @@ def main(args) -> int:
             "fault_to_zero_ms", "latency_ms", "cycle_ms", "realtime")
     print(json.dumps({k: summary.get(k) for k in keep} | {"detections": len(summary["detections"])}, indent=1))
     print(f"log: {Path(args.out) / 'log.csv'}  summary: {Path(args.out) / 'summary.json'}")
-    return 0
+    print(verdict.one_line(summary), file=sys.stdout if summary["verdict"] == "ok" else sys.stderr)
+    return 0 if summary["verdict"] == "ok" else verdict.EXIT_INVALID

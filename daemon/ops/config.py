@@ -190,6 +190,13 @@ SCHEMA = Section(
                 "consistency_check": Key("bool", "plant-side check Dec(Ψ̄) = Φ̄·ξ̄ (catches substitution and replay)", False),
                 "log_csv": Key("path", "per-cycle log file", None, nullable=True),
                 "realtime": _realtime_section("while the loop runs"),
+                "verdict": Section(
+                    {
+                        "max_miss_fraction": Key("float", "a run whose periods missed their deadline more often than this "
+                                                 "(outside fault windows asked for) is judged invalid", 0.01, min=0.0, max=1.0),
+                    },
+                    "when a run's numbers can be trusted (plant/verdict.py)",
+                ),
             },
             "the plant-side loop",
         ),

@@ -47,6 +47,7 @@ import signal
 import numpy as np
 
 from khe_stage.daemon.encrypted.engines import PlantCrypto
+from khe_stage.daemon.plant import verdict
 from khe_stage.daemon.encrypted.matrix import DecPlusResult
 from khe_stage.daemon.net import protocol
 from khe_stage.daemon.net.tls import TlsSettings
@@ -189,12 +190,17 @@ class PlantLoop:
         self._backoff = self.backoff0
         self._next_connect = 0.0
         self._stop = False
+        self.stopped_by: str | None = None
+        self._interrupted: str | None = None  # what stopped the schedule before its last cycle
+        self._link_up_at_end: bool | None = None
         self.first_cycle = 0  # k0 of the current connection
         self.pre: Exchange | None = None
 
     # ---- control from outside -----------------------------------------------------------------
-    def stop(self, *_):
+    def stop(self, signum=None, _frame=None):
+        """Stop after the current cycle (SIGTERM, SIGINT, or a call); the summary says by what."""
         self._stop = True
+        self.stopped_by = signal.Signals(signum).name if signum else "a stop request"
 
     def rearm(self, *_):
         """Operator re-arm (SIGUSR1): clears every held fault and restarts x̌ from the measurement."""
@@ -506,6 +512,7 @@ class PlantLoop:
             finally:
                 self.driver.disable()
                 realtime.unfreeze_gc(rt["gc_freeze"])
+                self._link_up_at_end = bool(self.link.connected)
                 self.link.close()
                 self.stats.finish()
                 rt_state.release()
@@ -563,10 +570,15 @@ class PlantLoop:
                 self.pre = self._pre_phase(next_k, t_start + (next_k - 1) * self.Ts)
             self._record(rec)
             k = next_k
+        if k < n_cycles:
+            self._interrupted = self.stopped_by
 
     def summary(self, rt_state=None, **extra) -> dict:
+        """The run's summary (plant/stats.py) with its verdict (plant/verdict.py)."""
         rt = {"fifo": rt_state.fifo, "wait": rt_state.wait, "refused": list(rt_state.refused)} if rt_state else None
-        return self.stats.summary(extra={"realtime": rt, "key_bits": self.crypto.pk.bits, "controller": self.design.kind, **extra})
+        s = self.stats.summary(extra={"realtime": rt, "key_bits": self.crypto.pk.bits, "controller": self.design.kind,
+                                      "interrupted": self._interrupted, "link_up_at_end": self._link_up_at_end, **extra})
+        return verdict.judge(s, self.cfg)
 
 
 def _order(c: Component):

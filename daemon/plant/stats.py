@@ -14,6 +14,9 @@ Definitions (the summary's keys):
                             reply, its deadline) to its 0 A write: p50, p99, max
     detections              ⊥ and consistency episodes, one per component (record.py defines an
                             episode); ``fault_episodes`` every episode of any kind
+    deadline_misses_by_design  of deadline_misses, those inside fault windows asked for (an
+                            attack or MITM window and a short margin after it: `fault_windows`);
+                            ``periods_by_design`` the periods inside them (plant/verdict.py)
     rho                     ρ(e) over cycles 200…999 (2 s to 10 s), when the run's schedule reached
                             period 999; a skipped period has no sample and is left out of the mean
 
@@ -65,12 +68,20 @@ class RunStats:
         self.rho_sum, self.rho_n, self.last_k = 0.0, 0, -1
         self.rings = {name: Ring() for name in ("latency_ms", "cycle_ms", "fault_to_zero_ms", *PHASES)}
         self.episodes = EpisodeTracker(on_episode_start, on_episode_end)
+        self.fault_windows: list[tuple[float, float]] = []  # [t0, t1) in schedule time, seconds
+        self.missed_by_design = self.periods_by_design = 0
+
+    def _by_design(self, t_s: float) -> bool:
+        return any(t0 - 1e-9 <= t_s < t1 - 1e-9 for t0, t1 in self.fault_windows)
 
     def add(self, rec: CycleRecord) -> None:
         self.cycles += 1
         self.last_k = max(self.last_k, rec.k)
         if rec.timed_out:
             self.missed_cycles += 1
+        if self.fault_windows and self._by_design(rec.t_s):
+            self.periods_by_design += 1
+            self.missed_by_design += rec.timed_out
         if any(f.kind is FaultKind.OVERRUN for f in rec.faults):
             self.overruns += 1
         if rec.faults:
@@ -97,6 +108,10 @@ class RunStats:
         """Periods first_k … first_k + n − 1 were skipped (no sample, no record)."""
         self.skipped_periods += n
         self.last_k = max(self.last_k, first_k + n - 1)
+        if self.fault_windows:
+            inside = sum(self._by_design(k * self.period_s) for k in range(first_k, first_k + n))
+            self.periods_by_design += inside
+            self.missed_by_design += inside
 
     def finish(self) -> None:
         self.episodes.close_all()
@@ -113,6 +128,8 @@ class RunStats:
             "period_s": self.period_s,
             "deadline_misses": self.deadline_misses,
             "deadline_miss_fraction": self.deadline_misses / periods if periods else 0.0,
+            "deadline_misses_by_design": self.missed_by_design,
+            "periods_by_design": self.periods_by_design,
             "overruns": self.overruns,
             "skipped_periods": self.skipped_periods,
             "zeroed_cycles": self.zeroed,
