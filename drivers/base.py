@@ -19,11 +19,14 @@ import logging
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
+from khe_stage.daemon.errors import UserError
+
 log = logging.getLogger(__name__)
 
 
-class DriverError(Exception):
-    """A driver call failed; the message names the call and the code."""
+class DriverError(UserError):
+    """A driver call failed; the message names the call and the code (a missing board library,
+    an absent CAN interface: the operator's to fix, so the CLI prints it as one line)."""
 
 
 @dataclass(frozen=True)

@@ -124,10 +124,14 @@ class AttackInterface:
 
 
 def send(path, cmd: dict) -> dict:
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.connect(str(path))
-        s.sendall((json.dumps(cmd) + "\n").encode())
-        reply = json.loads(s.makefile().readline())
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(str(path))
+            s.sendall((json.dumps(cmd) + "\n").encode())
+            reply = json.loads(s.makefile().readline())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"cannot reach the attack interface at {path} ({exc}); it exists while a controller started "
+                        "with --attack-socket runs") from None
     if not reply.get("ok"):
         raise UserError(f"attack interface refused: {reply.get('error')}")
     return reply
@@ -135,7 +139,7 @@ def send(path, cmd: dict) -> dict:
 
 def scenario_command(scenario_path, Ts: float) -> dict:
     """The schedule command of an attack scenario YAML (validated like every config file)."""
-    a = config.load(scenario_path)["attack"]
+    a = config.load(scenario_path, scenario=True)["attack"]
     if a is None:
         raise UserError(f"{scenario_path}: attack: section is required in an attack scenario")
     return {"cmd": "schedule", "component": [int(v) for v in a["component"]], "lam": a["lam"],

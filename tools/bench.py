@@ -211,12 +211,18 @@ def bench_bits(bits: int, trials: int, progress=None, reference_trials: int | No
 
 def parse_bits(spec: str) -> list[int]:
     """'120' or 'start:stop:step' (stop inclusive, as the paper's 40…200 by 20)."""
-    if ":" in spec:
-        a, b, c = (int(x) for x in spec.split(":"))
-        if c <= 0 or b < a:
-            raise ValueError(f"bad key-length range {spec!r}")
-        return list(range(a, b + 1, c))
-    return [int(spec)]
+    try:
+        if ":" in spec:
+            a, b, c = (int(x) for x in spec.split(":"))
+            bits = list(range(a, b + 1, c)) if c > 0 and b >= a else []
+        else:
+            bits = [int(spec)]
+    except ValueError:
+        bits = []
+    if not bits or not all(16 <= b <= 4096 for b in bits):
+        raise UserError(f"--bits {spec!r}: give a key length or start:stop:step (stop inclusive, step > 0), "
+                        "each between 16 and 4096 bits (e.g. 120 or 40:200:20)")
+    return bits
 
 
 def plot(results: list[dict], path: str) -> None:

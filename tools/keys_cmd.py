@@ -10,10 +10,14 @@ def add_keygen_arguments(p) -> None:
 
 
 def keygen(args) -> int:
+    from khe_stage.daemon.errors import UserError
     from khe_stage.daemon.khe import group, keyfiles, textbook
 
-    p = group.published_safe_prime(args.group) if args.group else None
-    pk, skd, skh = textbook.gen(bits=args.bits, p=p)
+    try:
+        p = group.published_safe_prime(args.group) if args.group else None
+        pk, skd, skh = textbook.gen(bits=args.bits, p=p)
+    except ValueError as exc:  # a key length out of range, an unknown published group
+        raise UserError(f"{'--group' if args.group else '--bits'}: {exc}") from None
     paths = keyfiles.write_keys(args.out, pk, skd, skh, overwrite=args.force)
     print(f"key set {pk.fingerprint()} ({pk.bits}-bit p)")
     for name, path in paths.items():

@@ -167,6 +167,8 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
     if cfg["transport"]["tls"] is not None:
         raise UserError(f"{cfg.get('_source', 'config')}: transport.tls: `khe-stage run` starts its own controller beside it; "
                         "TLS is for the two services, each with its own certificate (README, 'The controller link')")
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: is a file; give a folder for log.csv and summary.json")
     out.mkdir(parents=True, exist_ok=True)
     private = None
     if cfg["transport"]["address"].startswith("unix:"):

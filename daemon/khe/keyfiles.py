@@ -53,6 +53,18 @@ _SKD_FIELDS = ("k0", "k1", "k_hat0", "k_hat1", "k_tilde00", "k_tilde01", "k_tild
 _SKH_FIELDS = ("k_tilde00", "k_tilde01", "k_tilde10", "k_tilde11")
 
 
+def _make_folders(folder: Path) -> None:
+    """Create ``folder`` and any missing parents as 0700, whatever the umask (a umask of 0777
+    would otherwise leave a folder nobody can use); folders that exist are left as they are."""
+    missing = []
+    while not folder.exists():
+        missing.append(folder)
+        folder = folder.parent
+    for f in reversed(missing):
+        f.mkdir()
+        os.chmod(f, 0o700)
+
+
 def write_keys(directory, pk: PublicKey, skd: DecryptionKey, skh: HomomorphicKey, overwrite: bool = False) -> dict:
     """Write the three key files into ``directory`` (created 0700 if missing); return their paths."""
     d = Path(directory)
@@ -63,7 +75,7 @@ def write_key_files(pk_path, skd_path, skh_path, pk, skd, skh, overwrite: bool =
     """Write the three key files at the given paths (parent folders created 0700)."""
     paths = {"pk": Path(pk_path), "skd": Path(skd_path), "skh": Path(skh_path)}
     for path in paths.values():
-        path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        _make_folders(path.parent)
     fp = pk.fingerprint()
     _write(paths["pk"], _hexdoc("public", fp, pk, _PK_FIELDS), 0o644, overwrite)
     skd_doc = _hexdoc("decryption", fp, skd, _SKD_FIELDS)

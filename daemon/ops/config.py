@@ -34,15 +34,16 @@ _REQUIRED = object()
 class Key:
     """One leaf of the schema: its type, default, bounds and documentation."""
 
-    type: str  # float | int | bool | str | path | floats | matrix | address | any-of choices
+    type: str  # float | int | bool | str | path | floats | ints | matrix | address | any-of choices
     doc: str
     default: Any = _REQUIRED
     unit: str = ""
     min: float | None = None
     max: float | None = None
     choices: tuple = ()
-    length: int | None = None  # for floats
+    length: int | None = None  # for floats and ints
     nullable: bool = False
+    positive: bool = False  # for float and int: strictly above 0
 
 
 @dataclass
@@ -84,7 +85,7 @@ def _realtime_section(gc_when: str) -> Section:
         {
             "required": Key("bool", "stop if a realtime setting is refused (else warn)", False),
             "priority": Key("int", "SCHED_FIFO priority, 0 = leave the scheduler alone", 0, min=0, max=99),
-            "cpus": Key("floats", "CPU affinity (list of CPU numbers), empty = all", []),
+            "cpus": Key("ints", "CPU affinity (list of CPU numbers), empty = all", []),
             "mlockall": Key("bool", "lock the process's memory", False),
             "gc_freeze": Key("bool", f"freeze the garbage collector {gc_when}", True),
             "wait": Key(
@@ -139,8 +140,8 @@ SCHEMA = Section(
         ),
         "crypto": Section(
             {
-                "gamma_phi": Key("float", "quantization gain γΦ", 1e15, min=0),
-                "gamma_xi": Key("float", "quantization gain γξ", 1e16, min=0),
+                "gamma_phi": Key("float", "quantization gain γΦ", 1e15, positive=True),
+                "gamma_xi": Key("float", "quantization gain γξ", 1e16, positive=True),
                 "xi_bounds": Key("floats", "bound on |ξ_j| per component (overflow check and run-time bounds)", None, nullable=True),
                 "u_bound_amperes": Key("float", "decoding sanity bound: a decoded |ǔ| above it is a fault like ⊥ (must exceed the "
                                        "driver's max_current_amperes, to which a valid ǔ is saturated)", 10.0, "A", min=0),
@@ -275,7 +276,7 @@ SCHEMA = Section(
         ),
         "attack": Section(
             {
-                "component": Key("floats", "[i, j, θ] (1-based) of Enc(Φ̄_ij^θ)", None, length=3),
+                "component": Key("ints", "[i, j, θ] (1-based) of Enc(Φ̄_ij^θ)", None, length=3),
                 "lam": Key("int", "factor λ multiplying ε", 2, min=1),
                 "t0_s": Key("float", "attack window start", 5.0, "s", min=0),
                 "t1_s": Key("float", "attack window end (exclusive)", 10.0, "s", min=0),
@@ -328,6 +329,13 @@ def _check_leaf(key: Key, value, src: str, path: str, base: Path):
         if key.length is not None and len(value) != key.length:
             _fail(src, path, f"expected {key.length} numbers, got {len(value)}")
         value = [float(v) for v in value]
+        if not all(math.isfinite(v) for v in value):
+            _fail(src, path, f"expected finite numbers, got {value!r}")
+    elif t == "ints":
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+            _fail(src, path, f"expected a list of integers, got {value!r}")
+        if key.length is not None and len(value) != key.length:
+            _fail(src, path, f"expected {key.length} integers, got {len(value)}")
     elif t == "matrix":
         if not isinstance(value, list) or not value or any(not isinstance(r, list) for r in value):
             _fail(src, path, f"expected a list of rows, got {value!r}")
@@ -338,6 +346,8 @@ def _check_leaf(key: Key, value, src: str, path: str, base: Path):
         _fail(src, path, f"expected one of {', '.join(map(str, key.choices))}, got {value!r}")
     if key.min is not None and t in ("float", "int") and value < key.min:
         _fail(src, path, f"must be ≥ {key.min}{' ' + key.unit if key.unit else ''}, got {value}")
+    if key.positive and t in ("float", "int") and not value > 0:
+        _fail(src, path, f"must be > 0{' ' + key.unit if key.unit else ''}, got {value}")
     if key.max is not None and t in ("float", "int") and value > key.max:
         _fail(src, path, f"must be ≤ {key.max}{' ' + key.unit if key.unit else ''}, got {value}")
     return value
@@ -413,8 +423,10 @@ def _cross_checks(cfg: dict, src: str) -> None:
             _fail(src, "attack.t1_s", "must be later than attack.t0_s")
 
 
-def load(path) -> dict:
-    """Read and validate a YAML config file."""
+def load(path, scenario: bool = False) -> dict:
+    """Read and validate a YAML config file.  A file with only an ``attack:`` section is an
+    attack scenario, an overlay for `--attack`: refused unless ``scenario`` (so that `run` or
+    `analyze` on it says what it is instead of running the defaults)."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -424,6 +436,9 @@ def load(path) -> dict:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if not scenario and isinstance(data, dict) and set(data) == {"attack"}:
+        raise ConfigError(f"{path}: is an attack scenario (an `attack:` section only): give it to --attack, "
+                          "with --config naming a run config such as config/sim-dob-pid.yaml")
     cfg = validate(data, str(path), path.parent.resolve())  # absolute: a config written elsewhere still points here
     cfg["_source"] = str(path)
     return cfg

@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import math
 
+from khe_stage.daemon.errors import UserError
 from khe_stage.daemon.plant.record import FaultKind
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, start_http_server
 
@@ -38,6 +39,16 @@ log = logging.getLogger("khe_stage.metrics")
 BUCKETS_S = (5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 3e-3, 5e-3, 7.5e-3, 1e-2, 1.5e-2, 2e-2, 5e-2)
 VERSION = "0.1.0"
 
+
+
+def _listen(cfg: dict, port_key: str, registry) -> None:
+    """Serve ``registry`` on metrics.address:metrics.<port_key>, or say which key to change."""
+    address, port = cfg["metrics"]["address"], cfg["metrics"][port_key]
+    try:
+        start_http_server(port, address, registry=registry)
+    except OSError as exc:
+        raise UserError(f"metrics.{port_key}: cannot serve metrics on {address}:{port} ({exc.strerror or exc}); "
+                        f"choose another port or set metrics.enabled: false") from None
 
 class DaemonMetrics:
     def __init__(self, registry: CollectorRegistry | None = None, key_bits: int = 0, controller: str = ""):
@@ -70,7 +81,7 @@ class DaemonMetrics:
     @classmethod
     def serve(cls, cfg: dict, key_bits: int = 0, controller: str = "") -> "DaemonMetrics":
         m = cls(key_bits=key_bits, controller=controller or cfg["controller"]["kind"])
-        start_http_server(cfg["metrics"]["daemon_port"], cfg["metrics"]["address"], registry=m.registry)
+        _listen(cfg, "daemon_port", m.registry)
         log.info("daemon metrics on http://%s:%d/metrics", cfg["metrics"]["address"], cfg["metrics"]["daemon_port"])
         return m
 
@@ -126,7 +137,7 @@ class ControllerMetrics:
     @classmethod
     def serve(cls, cfg: dict) -> "ControllerMetrics":
         m = cls()
-        start_http_server(cfg["metrics"]["controller_port"], cfg["metrics"]["address"], registry=m.registry)
+        _listen(cfg, "controller_port", m.registry)
         log.info("controller metrics on http://%s:%d/metrics", cfg["metrics"]["address"], cfg["metrics"]["controller_port"])
         return m
 

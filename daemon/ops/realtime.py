@@ -63,7 +63,8 @@ def apply(rt: dict, who: str = "daemon") -> RealtimeState:
     def refuse(what: str, why: str):
         msg = f"realtime: {what} refused ({why})"
         if rt["required"]:
-            raise RealtimeRefused(msg + "; daemon.realtime.required is true")
+            section = "daemon.realtime" if who == "daemon" else "controller_process.realtime"
+            raise RealtimeRefused(f"{msg}; {section}.required is true")
         log.warning(msg)
         refused.append(what)
 
