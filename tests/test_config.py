@@ -13,7 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.mark.parametrize("path", sorted((REPO / "config").glob("*.yaml")), ids=lambda p: p.name)
 def test_every_shipped_config_is_valid(path):
-    cfg = config.load(path)
+    cfg = config.load(path, scenario=path.name.startswith("attack-"))  # attack-*.yaml are --attack overlays
     assert cfg["_source"] == str(path)
 
 
@@ -44,7 +44,7 @@ def write(tmp_path, text):
 )
 def test_bad_configs_are_refused_with_the_key_path(tmp_path, text, pattern):
     with pytest.raises(config.ConfigError, match=pattern):
-        config.load(write(tmp_path, text))
+        config.load(write(tmp_path, text), scenario=text.startswith("attack:"))
 
 
 def test_cli_prints_one_clear_line_and_exits_2(tmp_path):
