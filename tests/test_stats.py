@@ -1,4 +1,6 @@
 """The run summary's counts and quantiles, from known typed records (plant.stats)."""
+import math
+
 import pytest
 
 from khe_stage.daemon.plant.record import Component, CycleRecord, Fault, FaultKind, Phase
@@ -28,7 +30,7 @@ def test_summary_counts_zeroed_cycles_by_reason_late_starts_and_misses():
     assert out["zeroed_cycles"] == 3 and out["zeroed_by_reason"] == {"bottom": 1, "timeout": 2}
     # 5 cycles ran and 1 period was skipped: misses are periods (2 cycles + 1 skipped) of 6
     assert out["deadline_misses"] == 3 and out["skipped_periods"] == 1 and abs(out["deadline_miss_fraction"] - 3 / 6) < 1e-12
-    assert out["latency_ms"] == pytest.approx({"p50": 2.5, "p99": 4.5, "max": 4.5})
+    assert out["latency_ms"] == pytest.approx({"p50": 2.5, "p99": 4.5, "max": 4.5}, rel=0.005)
     assert out["rho"] is None  # fewer than 1000 cycles: no ρ window
 
 
@@ -69,11 +71,60 @@ def test_one_detection_per_component_and_episode():
         (0.01, [6, 1, 2], "eval", 2), (0.02, [5, 5, 2], "dec", 1), (0.04, [6, 1, 2], "eval", 1)]
 
 
-def test_quantiles_keep_a_bounded_window():
-    from khe_stage.daemon.plant.stats import WINDOW, Ring
+def test_histogram_quantiles_are_within_half_a_percent_in_fixed_memory():
+    import random
 
-    r = Ring()
-    for v in range(WINDOW + 100):
-        r.add(float(v))
-    assert len(r.values()) == WINDOW and max(r.values()) == WINDOW + 99 and min(r.values()) == 100
+    from khe_stage.daemon.plant.stats import LogHistogram
+
+    rng = random.Random(3)
+    h = LogHistogram()
+    size = len(h.counts)
+    values = [rng.lognormvariate(1.0, 0.6) for _ in range(20000)] + [0.0] * 30 + [250.0]
+    for v in values:
+        h.add(v)
+    v = sorted(values)
+    for q in (0.01, 0.5, 0.9, 0.99, 0.999):
+        exact = v[math.ceil(q * len(v)) - 1]
+        assert h.quantile(q) == pytest.approx(exact, rel=0.005)
+    assert h.max == 250.0 and h.quantile(1.0) == 250.0 and h.quantile(0.001) == 0.0  # the zeros
+    assert len(h.counts) == size  # memory does not grow with the number of values
+    assert LogHistogram().quantiles() == {"p50": None, "p99": None, "max": None}
     assert quantiles([1.0, 2.0, 3.0, 4.0]) == {"p50": 2.5, "p99": 4.0, "max": 4.0}
+
+
+
+
+def test_the_cycle_log_queue_is_bounded_and_counts_what_it_drops(tmp_path, monkeypatch):
+    import threading
+
+    from khe_stage.daemon.ops import cyclelog
+
+    monkeypatch.setattr(cyclelog, "MAX_QUEUED", 5)
+    log = cyclelog.CycleLog(tmp_path / "log.csv")
+    gate = threading.Event()
+
+    class StallingWriter:  # a disk that stalls
+        def __init__(self, w):
+            self.w = w
+
+        def writerow(self, row):
+            gate.wait(10)
+            self.w.writerow(row)
+
+    log._csv = StallingWriter(log._csv)
+    for k in range(20):
+        log.append(_rec(k))
+    gate.set()
+    log.close()
+    rows = (tmp_path / "log.csv").read_text().splitlines()[1:]
+    assert log.dropped >= 20 - 5 - 1 and len(rows) + log.dropped == 20  # (the writer may hold one)
+
+
+def test_episodes_kept_are_bounded():
+    from khe_stage.daemon.plant.record import EpisodeTracker
+
+    t = EpisodeTracker(max_kept=3)
+    for k in range(0, 200, 20):  # ten separate bottom episodes
+        t.add(_rec(k, faults=[BOTTOM], bottoms=[BOTTOM.components[0]]))
+        t.add(_rec(k + 1))
+    assert t.total == 10 and len(t.episodes()) == 3 and t.episodes()[0].first_k == 140

@@ -64,6 +64,7 @@ def main(args) -> int:
         if cyclelog is not None:
             cyclelog.close()
         notifier.stopping()
+    summary["log_rows_dropped"] = cyclelog.dropped if cyclelog is not None else 0
     # systemd's SIGTERM is the service's normal end: judged by the other reasons, and exit 0
     stopped_by_service = summary.get("interrupted") == "SIGTERM"
     if stopped_by_service:

@@ -228,6 +228,7 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
         if summary is None:  # a failed run still leaves what it recorded
             summary = loop.summary(failed=True, error=error) if loop is not None else {"cycles": 0, "failed": True, "error": error}
         summary["controller_exit_code"] = rc
+        summary["log_rows_dropped"] = cyclelog.dropped if cyclelog is not None else 0
         summary["config"] = cfg.get("_source")
         verdict.judge(summary, cfg)
         write_summary(out / "summary.json", summary)

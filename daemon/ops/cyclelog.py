@@ -2,7 +2,10 @@
 
 The loop hands each cycle's `CycleRecord` to `CycleLog.append`, which only queues it: a writer
 thread formats and writes, flushing at least every `FLUSH_EVERY_S`, so file I/O never runs on
-the loop's thread, and nothing is kept in memory once written.  `close()` drains the queue and
+the loop's thread, and nothing is kept in memory once written.  The queue holds at most
+`MAX_QUEUED` records (a stalled disk must not grow the daemon's memory): beyond that a record is
+dropped, counted in ``dropped`` (the summary's ``log_rows_dropped``) and said in the log, at
+most once per `DROP_LOG_EVERY_S`.  `close()` drains the queue and
 flushes, and is called from a ``finally`` so a run that fails still leaves its log on disk.
 
 Columns (units in the names): `plant.record.CSV_COLUMNS`.  ``fault`` is the kind of the cycle's
@@ -15,13 +18,19 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import queue
 import threading
+import time
 from pathlib import Path
 
 from khe_stage.daemon.plant.record import CSV_COLUMNS
 
 FLUSH_EVERY_S = 0.5
+MAX_QUEUED = 10_000  # 100 s of cycles at 100 Hz
+DROP_LOG_EVERY_S = 10.0
+
+log = logging.getLogger("khe_stage.daemon")
 
 
 class CycleLog:
@@ -32,12 +41,22 @@ class CycleLog:
         self._csv = csv.writer(self._fh)
         self._csv.writerow(CSV_COLUMNS)
         self._fh.flush()
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._q: queue.Queue = queue.Queue(MAX_QUEUED)
+        self.dropped = 0
+        self._dropped_logged, self._drop_logged_at = 0, -DROP_LOG_EVERY_S
         self._thread = threading.Thread(target=self._writer, name="cyclelog", daemon=True)
         self._thread.start()
 
     def append(self, rec) -> None:
-        self._q.put(rec)
+        try:
+            self._q.put_nowait(rec)
+        except queue.Full:
+            self.dropped += 1
+            now = time.monotonic()
+            if now - self._drop_logged_at >= DROP_LOG_EVERY_S:
+                log.warning("cycle log %s: writer behind by %d rows; %d rows dropped so far (%d since the last line)",
+                            self.path, MAX_QUEUED, self.dropped, self.dropped - self._dropped_logged)
+                self._dropped_logged, self._drop_logged_at = self.dropped, now
 
     def _writer(self) -> None:
         while True:
@@ -54,7 +73,10 @@ class CycleLog:
     def close(self) -> None:
         if self._fh.closed:
             return
-        self._q.put(None)
+        try:
+            self._q.put(None, timeout=10)  # waits while the queue is full: the writer is draining it
+        except queue.Full:
+            log.error("cycle log %s: the writer did not drain its queue in 10 s", self.path)
         self._thread.join(timeout=10)
         self._fh.flush()
         self._fh.close()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -254,10 +255,9 @@ class EpisodeTracker:
 
     def __init__(self, on_start=None, on_end=None, max_kept: int = 10_000):
         self.open: dict = {}
-        self.closed: list[Episode] = []
+        self.closed: deque[Episode] = deque(maxlen=max_kept)  # a service running for weeks keeps the latest only
         self.total = 0
         self.on_start, self.on_end = on_start, on_end
-        self.max_kept = max_kept  # a service running for weeks keeps the latest episodes only
 
     def add(self, rec: CycleRecord) -> None:
         keys = fault_keys(rec)
@@ -283,8 +283,6 @@ class EpisodeTracker:
     def _close(self, key) -> None:
         ep = self.open.pop(key)
         self.closed.append(ep)
-        if len(self.closed) > self.max_kept:
-            del self.closed[0]
         if self.on_end:
             self.on_end(ep)
 

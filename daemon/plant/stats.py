@@ -20,7 +20,10 @@ Definitions (the summary's keys):
     rho                     ρ(e) over cycles 200…999 (2 s to 10 s), when the run's schedule reached
                             period 999; a skipped period has no sample and is left out of the mean
 
-Quantiles are over the latest `WINDOW` cycles (all of them in any run of under 27 minutes).
+Quantiles are over the whole run, from fixed-bin histograms (`LogHistogram`): bins 1 % wide
+on a log scale from 1 µs to 100 s, so a quantile is within ±0.5 % of the exact order statistic
+(nearest rank), and ``max`` is exact.  Memory is fixed (15 kB per quantity) however long the
+service runs.
 """
 from __future__ import annotations
 
@@ -29,28 +32,57 @@ from array import array
 
 from khe_stage.daemon.plant.record import CycleRecord, EpisodeTracker, FaultKind
 
-WINDOW = 1 << 14  # 16384 cycles: 2.7 min at 100 Hz; 128 kB per quantity
 PHASES = ("enc_ms", "wait_u_ms", "dec_ms", "pre_ms", "pre_wait_ms", "pre_dec_ms", "start_jitter_ms")
 
 
-class Ring:
-    """The latest ``size`` floats, in a fixed array."""
+class LogHistogram:
+    """Counts of non-negative values (milliseconds) in log-spaced bins, in fixed memory.
 
-    def __init__(self, size: int = WINDOW):
-        self.buf = array("d", bytes(8 * size))
+    Bin i holds values in [LOW·RATIO^i, LOW·RATIO^(i+1)); values below LOW count as zero-ish
+    (their own bin, reported as 0 or the exact max), above HIGH in the last bin.  A quantile is
+    the geometric centre of the bin holding its nearest-rank order statistic, capped at the exact
+    maximum: relative error ≤ √RATIO − 1 ≈ 0.5 %."""
+
+    LOW, HIGH, RATIO = 1e-3, 1e5, 1.01  # ms: 1 µs … 100 s, 1 % bins
+    _LOG_RATIO = math.log(RATIO)
+    N_BINS = math.ceil(math.log(HIGH / LOW) / _LOG_RATIO)
+
+    def __init__(self):
+        self.counts = array("q", bytes(8 * self.N_BINS))
+        self.below = 0  # values < LOW (a fault zeroed in the same microsecond, say)
         self.n = 0
+        self.max = None
 
     def add(self, v) -> None:
         if v is None or (isinstance(v, float) and math.isnan(v)):
             return
-        self.buf[self.n % len(self.buf)] = v
         self.n += 1
+        self.max = v if self.max is None or v > self.max else self.max
+        if v < self.LOW:
+            self.below += 1
+            return
+        i = min(self.N_BINS - 1, int(math.log(v / self.LOW) / self._LOG_RATIO))
+        self.counts[i] += 1
 
-    def values(self) -> list[float]:
-        return list(self.buf[: min(self.n, len(self.buf))])
+    def quantile(self, q: float):
+        if not self.n:
+            return None
+        rank = max(1, math.ceil(q * self.n))  # nearest rank, 1-based
+        seen = self.below
+        if rank <= seen:
+            return min(0.0, self.max)
+        for i, c in enumerate(self.counts):
+            seen += c
+            if seen >= rank:
+                return min(self.LOW * self.RATIO ** (i + 0.5), self.max)
+        return self.max
+
+    def quantiles(self) -> dict:
+        return {"p50": self.quantile(0.5), "p99": self.quantile(0.99), "max": self.max}
 
 
 def quantiles(values: list[float]) -> dict:
+    """Exact p50 (median), p99 (nearest rank) and max of a list (for small samples)."""
     if not values:
         return {"p50": None, "p99": None, "max": None}
     v = sorted(values)
@@ -66,7 +98,7 @@ class RunStats:
         self.zeroed = self.saturated = self.reinitialised = self.late_starts = 0
         self.zeroed_by_reason: dict[str, int] = {}
         self.rho_sum, self.rho_n, self.last_k = 0.0, 0, -1
-        self.rings = {name: Ring() for name in ("latency_ms", "cycle_ms", "fault_to_zero_ms", *PHASES)}
+        self.histograms = {name: LogHistogram() for name in ("latency_ms", "cycle_ms", "fault_to_zero_ms", *PHASES)}
         self.episodes = EpisodeTracker(on_episode_start, on_episode_end)
         self.fault_windows: list[tuple[float, float]] = []  # [t0, t1) in schedule time, seconds
         self.missed_by_design = self.periods_by_design = 0
@@ -96,12 +128,12 @@ class RunStats:
         if 200 <= rec.k < 1000 and not math.isnan(rec.y_m):
             self.rho_sum += abs(rec.r_m - rec.y_m)
             self.rho_n += 1
-        rings = self.rings
-        rings["latency_ms"].add(rec.latency_ms)
-        rings["cycle_ms"].add(rec.cycle_ms)
-        rings["fault_to_zero_ms"].add(rec.fault_to_zero_ms)
+        h = self.histograms
+        h["latency_ms"].add(rec.latency_ms)
+        h["cycle_ms"].add(rec.cycle_ms)
+        h["fault_to_zero_ms"].add(rec.fault_to_zero_ms)
         for name in PHASES:
-            rings[name].add(getattr(rec, name))
+            h[name].add(getattr(rec, name))
         self.episodes.add(rec)
 
     def skipped(self, first_k: int, n: int) -> None:
@@ -136,14 +168,14 @@ class RunStats:
             "zeroed_by_reason": dict(sorted(self.zeroed_by_reason.items())),
             "saturated_cycles": self.saturated,
             "reinitialisations": self.reinitialised,
-            "fault_to_zero_ms": quantiles(self.rings["fault_to_zero_ms"].values()),
+            "fault_to_zero_ms": self.histograms["fault_to_zero_ms"].quantiles(),
             "rho": self.rho_sum / self.rho_n if self.last_k >= 999 and self.rho_n else None,
             "rho_samples": self.rho_n,
-            "latency_ms": quantiles(self.rings["latency_ms"].values()),
-            "cycle_ms": quantiles(self.rings["cycle_ms"].values()),
-            "phase_ms": {name: quantiles(self.rings[name].values()) for name in PHASES},
+            "latency_ms": self.histograms["latency_ms"].quantiles(),
+            "cycle_ms": self.histograms["cycle_ms"].quantiles(),
+            "phase_ms": {name: self.histograms[name].quantiles() for name in PHASES},
             # How much of the period each phase uses, at its median and its p99 (fractions of T_s).
-            "share_of_period": {name: {q: (v / (1e3 * self.period_s) if v is not None else None) for q, v in quantiles(self.rings[name].values()).items() if q != "max"}
+            "share_of_period": {name: {q: (v / (1e3 * self.period_s) if v is not None else None) for q, v in self.histograms[name].quantiles().items() if q != "max"}
                                 for name in ("latency_ms", "cycle_ms", *PHASES[:-1])},
             "detections": [e.as_dict(self.period_s) for e in eps if e.kind in (FaultKind.BOTTOM, FaultKind.CONSISTENCY)],
             "fault_episodes": [e.as_dict(self.period_s) for e in eps],
