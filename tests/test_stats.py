@@ -128,3 +128,25 @@ def test_episodes_kept_are_bounded():
         t.add(_rec(k, faults=[BOTTOM], bottoms=[BOTTOM.components[0]]))
         t.add(_rec(k + 1))
     assert t.total == 10 and len(t.episodes()) == 3 and t.episodes()[0].first_k == 140
+
+
+def test_a_start_rotates_the_earlier_log_and_size_rotation_keeps_n_files(tmp_path):
+    from khe_stage.daemon.ops.cyclelog import CycleLog
+
+    path = tmp_path / "log.csv"
+    first = CycleLog(path)
+    first.append(_rec(0))
+    first.close()
+    earlier = path.read_text()
+    second = CycleLog(path, rotate_bytes=10_000, keep_files=2)  # a restart
+    assert (tmp_path / "log.csv.1").read_text() == earlier  # kept, not truncated
+    for k in range(200):  # ~40 kB of rows: several rotations
+        second.append(_rec(k))
+    second.close()
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["log.csv", "log.csv.1", "log.csv.2"]  # only the newest two rotated files stay
+    for p in tmp_path.iterdir():
+        lines = p.read_text().splitlines()
+        assert lines[0].startswith("k,t_s,") and p.stat().st_size < 10_000 + 500
+    last_k = [int(line.split(",")[0]) for line in path.read_text().splitlines()[1:]]
+    assert last_k[-1] == 199  # the newest rows are in the current file

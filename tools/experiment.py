@@ -23,7 +23,7 @@ from pathlib import Path
 
 from khe_stage.daemon.ops import config
 from khe_stage.daemon.errors import UserError
-from .run_cmd import run
+from .run_cmd import run, run_folder
 
 PAPER = {"rho_dob_pid": 2.669e-3, "rho_pid": 3.737e-3, "detection_t_s": 5.00,
          "case1": [6, 1, 2], "case2": [5, 5, 2]}
@@ -236,7 +236,8 @@ def main(args) -> int:
     for n, (name, cfg, attack) in enumerate(plan, 1):
         print(f"[{n}/{len(plan)}] {name} ...", file=sys.stderr, flush=True)
         cfg = copy.deepcopy(cfg)
-        summaries[name] = run(cfg, out / name, duration=args.duration, attack=attack)
+        # an experiment owns its run folders: a rerun replaces each run whole (run_folder, force)
+        summaries[name] = run(cfg, run_folder(out / name, force=True), duration=args.duration, attack=attack)
         logs[name] = _load_log(out / name / "log.csv")
         sm = summaries[name]
         print(f"      ρ = {sm['rho']}, zeroed {sm['zeroed_cycles']}, detections {len(sm['detections'])}", file=sys.stderr, flush=True)

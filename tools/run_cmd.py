@@ -42,7 +42,9 @@ log = logging.getLogger("khe_stage.run")
 
 def add_arguments(p) -> None:
     p.add_argument("--config", required=True)
-    p.add_argument("--out", required=True, help="output directory for log.csv, summary.json, controller.log")
+    p.add_argument("--out", required=True, help="output folder for log.csv, summary.json, controller.log "
+                   "(one that already holds a run gets a fresh run-N subfolder, unless --force)")
+    p.add_argument("--force", action="store_true", help="replace the run already in --out instead of writing run-N beside it")
     p.add_argument("--duration", type=float, help="override reference.duration_s (seconds)")
     p.add_argument("--attack", help="EXPERIMENT ONLY: attack scenario YAML applied inside the controller")
     p.add_argument("--mitm", help="EXPERIMENT ONLY: JSON rules for a man-in-the-middle proxy process between the two (see `khe-stage mitm`)")
@@ -161,14 +163,36 @@ class MitmProcess(ServiceProcess):
         super().__init__(["mitm", "--config", str(config_path), "--listen", listen, "--upstream", upstream, "--rules", str(rules)], log_path)
 
 
+RUN_FILES = ("log.csv", "summary.json", "controller.log", "controller.yaml", "mitm.log")
+
+
+def run_folder(out: Path, force: bool = False) -> Path:
+    """Where a run into ``out`` goes: ``out`` itself if it holds no run; with ``force``, ``out``
+    with the earlier run's files removed; else the first free ``out/run-N`` (N = 2, 3, …), so
+    that a command can be rerun as written and never mixes two runs in one folder."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: is a file; give a folder for log.csv and summary.json")
+    if not any((out / name).exists() for name in RUN_FILES):
+        return out
+    if force:
+        for name in RUN_FILES:
+            (out / name).unlink(missing_ok=True)
+        for rotated in out.glob("log.csv.*"):
+            rotated.unlink()
+        return out
+    n = 2
+    while (out / f"run-{n}").exists():
+        n += 1
+    return out / f"run-{n}"
+
+
 def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None = None, mitm_rules: str | None = None) -> dict:
-    """One run: controller process (and, with ``mitm_rules``, a proxy process in front of it),
-    the plant loop in this process; returns the summary, also written to DIR/summary.json."""
+    """One run into the folder ``out`` (see `run_folder` for choosing it): controller process
+    (and, with ``mitm_rules``, a proxy process in front of it), the plant loop in this process;
+    returns the summary, also written to DIR/summary.json."""
     if cfg["transport"]["tls"] is not None:
         raise UserError(f"{cfg.get('_source', 'config')}: transport.tls: `khe-stage run` starts its own controller beside it; "
                         "TLS is for the two services, each with its own certificate (README, 'The controller link')")
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: is a file; give a folder for log.csv and summary.json")
     out.mkdir(parents=True, exist_ok=True)
     private = None
     if cfg["transport"]["address"].startswith("unix:"):
@@ -237,10 +261,13 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
 
 def main(args) -> int:
     cfg = config.load(args.config)
-    summary = run(cfg, Path(args.out), args.duration, args.attack, args.mitm)
+    out = run_folder(Path(args.out), args.force)
+    if out != Path(args.out):
+        log.info("%s holds an earlier run; this one goes to %s (--force replaces it instead)", args.out, out)
+    summary = run(cfg, out, args.duration, args.attack, args.mitm)
     keep = ("rho", "cycles", "deadline_misses", "deadline_miss_fraction", "zeroed_cycles", "zeroed_by_reason", "saturated_cycles",
             "fault_to_zero_ms", "latency_ms", "cycle_ms", "realtime")
     print(json.dumps({k: summary.get(k) for k in keep} | {"detections": len(summary["detections"])}, indent=1))
-    print(f"log: {Path(args.out) / 'log.csv'}  summary: {Path(args.out) / 'summary.json'}")
+    print(f"log: {out / 'log.csv'}  summary: {out / 'summary.json'}")
     print(verdict.one_line(summary), file=sys.stdout if summary["verdict"] == "ok" else sys.stderr)
     return 0 if summary["verdict"] == "ok" else verdict.EXIT_INVALID

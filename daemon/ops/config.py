@@ -189,7 +189,11 @@ SCHEMA = Section(
                 "reconnect_initial_s": Key("float", "first reconnect back-off", 0.02, "s", min=0.001),
                 "reconnect_max_s": Key("float", "largest reconnect back-off", 1.0, "s", min=0.001),
                 "consistency_check": Key("bool", "plant-side check Dec(Ψ̄) = Φ̄·ξ̄ (catches substitution and replay)", False),
-                "log_csv": Key("path", "per-cycle log file", None, nullable=True),
+                "log_csv": Key("path", "per-cycle log file (a start rotates an existing one to .1, never truncates it)", None, nullable=True),
+                "log_rotate_bytes": Key("int", "rotate the cycle log when it passes this size (≈ 40 kB/s at 100 Hz)", 100_000_000,
+                                        "bytes", min=10_000),
+                "log_keep_files": Key("int", "rotated cycle logs kept (log_csv.1 … .N); with log_rotate_bytes, bounds the disk used",
+                                      20, min=0),
                 "realtime": _realtime_section("while the loop runs"),
                 "verdict": Section(
                     {

@@ -8,6 +8,12 @@ dropped, counted in ``dropped`` (the summary's ``log_rows_dropped``) and said in
 most once per `DROP_LOG_EVERY_S`.  `close()` drains the queue and
 flushes, and is called from a ``finally`` so a run that fails still leaves its log on disk.
 
+**Rotation.** A start never erases an earlier log: if the file exists, it is rotated first
+(``log.csv`` → ``log.csv.1`` → ``log.csv.2`` …, as logrotate numbers them), and so is the
+current file whenever it passes ``rotate_bytes``; only the newest ``keep_files`` rotated files
+are kept, so a service's logs use at most about (keep_files + 1) · rotate_bytes of disk
+(`daemon.log_rotate_bytes`, `daemon.log_keep_files`).  Every file starts with the header.
+
 Columns (units in the names): `plant.record.CSV_COLUMNS`.  ``fault`` is the kind of the cycle's
 first fault (empty when the cycle was clean), with its phase, components and detail beside it;
 ``faults`` lists every fault of the cycle as kind@phase; ``bottoms`` every failing component as
@@ -33,19 +39,48 @@ DROP_LOG_EVERY_S = 10.0
 log = logging.getLogger("khe_stage.daemon")
 
 
+def rotate(path: Path, keep_files: int) -> None:
+    """path → path.1 → path.2 …, dropping what would go beyond path.<keep_files>."""
+    for n in range(keep_files, 0, -1):
+        older = path.with_name(f"{path.name}.{n}")
+        if n == keep_files:
+            older.unlink(missing_ok=True)
+        elif older.exists():
+            older.rename(path.with_name(f"{path.name}.{n + 1}"))
+    if keep_files > 0 and path.exists():
+        path.rename(path.with_name(f"{path.name}.1"))
+    else:
+        path.unlink(missing_ok=True)
+
+
 class CycleLog:
-    def __init__(self, path):
+    def __init__(self, path, rotate_bytes: int | None = None, keep_files: int = 10):
         self.path = Path(path)
+        self.rotate_bytes, self.keep_files = rotate_bytes, keep_files
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "w", newline="", buffering=1 << 16)
-        self._csv = csv.writer(self._fh)
-        self._csv.writerow(CSV_COLUMNS)
-        self._fh.flush()
+        if self.path.exists():
+            if self.path.stat().st_size > 0:
+                rotate(self.path, keep_files)  # an earlier start's log is kept, never truncated
+            else:
+                self.path.unlink()
+        self._open()
         self._q: queue.Queue = queue.Queue(MAX_QUEUED)
         self.dropped = 0
         self._dropped_logged, self._drop_logged_at = 0, -DROP_LOG_EVERY_S
         self._thread = threading.Thread(target=self._writer, name="cyclelog", daemon=True)
         self._thread.start()
+
+    def _open(self) -> None:
+        self._fh = open(self.path, "x", newline="", buffering=1 << 16)
+        self._csv = csv.writer(self._fh)
+        self._csv.writerow(CSV_COLUMNS)
+        self._fh.flush()
+
+    def _rotate_if_full(self) -> None:
+        if self.rotate_bytes and self._fh.tell() >= self.rotate_bytes:
+            self._fh.close()
+            rotate(self.path, self.keep_files)
+            self._open()
 
     def append(self, rec) -> None:
         try:
@@ -68,6 +103,7 @@ class CycleLog:
             if rec is None:
                 break
             self._csv.writerow(rec.csv_row())
+            self._rotate_if_full()
         self._fh.flush()
 
     def close(self) -> None:
