@@ -294,6 +294,9 @@ def test_an_overrun_writes_zero_at_once_and_counts_every_skipped_period(tmp_path
             if self.stalled_at is not None and self.skipped is None:  # the stalled cycle's own overrun
                 self.skipped = skipped
 
+        def state(self, connected, latched, open_kinds):
+            pass
+
     cfg_path = write_config(tmp_path, keyset=keyset, reference={"profile": "steps", "steps": [[0.0, 0.02]]})
     cfg = config.load(cfg_path)
     ctl = start_controller(tmp_path, cfg_path)

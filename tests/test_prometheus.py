@@ -102,3 +102,19 @@ def test_every_panel_expression_returns_data_from_a_live_run(tmp_path, keyset):
         prom_proc.terminate()
         prom_proc.wait(10)
     assert not missing, missing
+
+
+def test_alert_rules_check_and_fire_as_specified():
+    prometheus_binary()  # Debian's prometheus package brings promtool
+    promtool = shutil.which("promtool")
+    if promtool is None:
+        if os.environ.get("CI"):
+            pytest.fail("promtool is missing beside prometheus")
+        pytest.skip("promtool is not installed")
+    rules = REPO / "tools/grafana/alerts.yml"
+    r = subprocess.run([promtool, "check", "rules", str(rules)], capture_output=True, text=True)
+    assert r.returncode == 0 and "SUCCESS: 6 rules found" in r.stdout, r.stdout + r.stderr
+    r = subprocess.run([promtool, "test", "rules", "alerts_test.yml"], cwd=REPO / "tests", capture_output=True, text=True)
+    assert r.returncode == 0 and "SUCCESS" in r.stdout, r.stdout + r.stderr
+    # the shipped scrape config loads these rules
+    assert "alerts.yml" in yaml.safe_load((REPO / "tools/grafana/prometheus.yml").read_text())["rule_files"]

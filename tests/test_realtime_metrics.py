@@ -54,8 +54,19 @@ def test_metric_names_units_and_buckets():
                  'khe_stage_cycle_seconds_bucket{le="0.0075"} 1.0', 'khe_stage_phase_seconds_count{phase="round_trip"} 1.0'):
         assert line in text, line
     names = {l.split("{")[0].split(" ")[0] for l in text.splitlines() if l and not l.startswith("#")}
-    for n in names:  # counters end in _total, and every quantity carries its base unit
+    # state gauges are 0/1 or counts of what is open now: unitless, like Prometheus' own `up`
+    state = {"khe_stage_controller_connected", "khe_stage_latched", "khe_stage_fault_episodes_open"}
+    assert state <= names
+    for n in names - state:  # counters end in _total, and every quantity carries its base unit
         assert n.endswith(("_total", "_created", "_bucket", "_count", "_sum", "_seconds", "_meters", "_amperes", "_bits", "_info")), n
+    m.state(connected=True, latched=True, open_kinds={"bottom": 2})
+    text = generate_latest(m.registry).decode()
+    for line in ("khe_stage_controller_connected 1.0", "khe_stage_latched 1.0", 'khe_stage_fault_episodes_open{kind="bottom"} 2.0',
+                 'khe_stage_fault_episodes_open{kind="timeout"} 0.0'):
+        assert line in text, line
+    m.state(connected=False, latched=False, open_kinds={})  # the episode closed: back to 0
+    text = generate_latest(m.registry).decode()
+    assert "khe_stage_controller_connected 0.0" in text and 'khe_stage_fault_episodes_open{kind="bottom"} 0.0' in text
     c = ControllerMetrics()
     c.request_done(0.002, [(5, 5, 2)])
     text = generate_latest(c.registry).decode()

@@ -70,11 +70,16 @@ class DaemonMetrics:
         self.e = Gauge("khe_stage_tracking_error_meters", "Tracking error r − y", registry=r)
         self.u = Gauge("khe_stage_current_amperes", "Current written to the amplifier", registry=r)
         self.dhat = Gauge("khe_stage_disturbance_estimate_amperes", "DOB's disturbance estimate d̂", registry=r)
+        self.connected = Gauge("khe_stage_controller_connected", "1 while the link to the controller is up", registry=r)
+        self.latched = Gauge("khe_stage_latched", "1 while the loop is latched at 0 A (on_fault: latch), until re-armed", registry=r)
+        self.open_episodes = Gauge("khe_stage_fault_episodes_open", "Fault episodes open now, by kind", ["kind"], registry=r)
         Gauge("khe_stage_key_bits", "Key length ℓ (bits of p)", registry=r).set(key_bits)
         Info("khe_stage_build", "khe-stage version and controller", registry=r).info({"version": VERSION, "controller": controller})
         # Pre-create the label sets the dashboard shows, so that they exist (at 0) from the start.
         for kind in FaultKind:
             self.zeroed.labels(kind.value)
+            self.open_episodes.labels(kind.value).set(0)
+        self._state = None
         for phase in ("enc", "round_trip", "dec", "pre"):
             self.phase.labels(phase)
 
@@ -84,6 +89,19 @@ class DaemonMetrics:
         _listen(cfg, "daemon_port", m.registry)
         log.info("daemon metrics on http://%s:%d/metrics", cfg["metrics"]["address"], cfg["metrics"]["daemon_port"])
         return m
+
+    def state(self, connected: bool, latched: bool, open_kinds: dict) -> None:
+        """The loop's state after a cycle: link up, latched, open fault episodes per kind
+        (set only when it changed: this runs every period)."""
+        state = (connected, latched, tuple(sorted(open_kinds.items())))
+        if state == self._state:
+            return
+        old_kinds = dict(self._state[2]) if self._state else {}
+        self._state = state
+        self.connected.set(1 if connected else 0)
+        self.latched.set(1 if latched else 0)
+        for kind in set(old_kinds) | set(open_kinds):
+            self.open_episodes.labels(kind).set(open_kinds.get(kind, 0))
 
     def cycle_done(self, rec) -> None:
         """Called once per cycle from the loop with its `CycleRecord`."""

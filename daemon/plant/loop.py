@@ -485,6 +485,11 @@ class PlantLoop:
         self.stats.add(rec)
         if self.cyclelog is not None:
             self.cyclelog.append(rec)
+        if self.metrics is not None:  # the state panels: link, latch, open episodes (after this cycle)
+            open_kinds: dict = {}
+            for kind, _component in self.stats.episodes.open:
+                open_kinds[kind.value] = open_kinds.get(kind.value, 0) + 1
+            self.metrics.state(self.link.connected, self.latched, open_kinds)
 
     def run(self, duration_s: float, connect_timeout_s: float = 10.0) -> dict:
         """Configure (realtime, signals), activate (connect, enable the driver, warm up), run the

@@ -2,6 +2,8 @@
 global:
   scrape_interval: 1s
   evaluation_interval: 1s
+rule_files:
+  - alerts.yml  # khe-stage's alerting rules (detection, latch, miss rate, controller down, no cycles)
 scrape_configs:
   - job_name: khe-stage-daemon
     static_configs:
