@@ -242,7 +242,7 @@ def test_a_persistent_bottom_is_never_answered_by_reinitialisation(tmp_path, key
     assert len(summary["detections"]) == 1 and summary["detections"][0]["component"] == [5, 5, 2]
     assert not any(r.faults for r in sink.recs if r.k > window[-1] + 3)  # resumes when the attack ends
     # the journal: one line as the episode starts, one as it ends, the same definition as the summary
-    assert caplog.text.count("fault episode: bottom 5.5.2@eval") == 1 and caplog.text.count("fault episode ended: bottom 5.5.2@eval") == 1
+    assert caplog.text.count("fault episode: bottom (i, j, θ) = (5, 5, 2) at eval") == 1 and caplog.text.count("fault episode ended: bottom (i, j, θ) = (5, 5, 2) at eval") == 1
 
 
 def test_rearm_clears_the_latch_and_restarts_from_the_measurement(tmp_path, keyset):

@@ -49,11 +49,9 @@ def main(argv=None) -> int:
     args = sub.parse_args(ns.args)
     args.command = ns.command
     args.verbose = ns.verbose = args.verbose or ns.verbose
-    logging.basicConfig(
-        level=logging.DEBUG if ns.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    from khe_stage.daemon.ops import journal
+
+    journal.configure(logging.DEBUG if ns.verbose else logging.INFO)  # sd-daemon priorities under systemd
     try:
         return getattr(mod, run)(args)
     except KeyboardInterrupt:

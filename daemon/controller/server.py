@@ -23,6 +23,7 @@ from pathlib import Path
 
 from khe_stage.daemon.khe import keyfiles
 from khe_stage.daemon.net import address, protocol, tls
+from khe_stage.daemon.ops import journal
 from khe_stage.daemon.encrypted import encoder
 from khe_stage.daemon.encrypted.engines import ControllerEngine
 from khe_stage.daemon.encrypted.matrix import EncryptedMatrix
@@ -40,6 +41,7 @@ REFILL_CHUNK = 4
 
 class ControllerServer:
     def __init__(self, cfg: dict, metrics=None, notifier=None):
+        self._refusals = journal.RateLimited(log, burst=10, window_s=10.0)  # a peer sending garbage fills no journal
         keys = cfg["keys"]
         if keys.get("decryption"):
             raise UserError(
@@ -111,11 +113,13 @@ class ControllerServer:
                 log.info("plant connected")
                 try:
                     self._serve(conn)
+                    log.info("plant disconnected")
+                except (ConnectionError, TimeoutError) as exc:  # an ordinary end of a connection: one line
+                    log.info("plant disconnected: %s", exc.strerror or type(exc).__name__)
                 except Exception:  # never let one connection take the server down
                     log.exception("connection ended by an unexpected error")
                 finally:
                     conn.close()
-                    log.info("plant disconnected")
         finally:
             rt_state.release()
             srv.close()
@@ -132,13 +136,13 @@ class ControllerServer:
             tls.check_peer(secured, self.tls)
             return secured
         except (ssl.SSLError, OSError) as exc:
-            log.warning("dropping peer: TLS refused (%s)", exc)
+            self._refusals.log(logging.WARNING, "dropping peer: TLS refused (%s)", exc)
             conn.close()
             return None
 
     def _send_error(self, conn, seq: int, code: int, msg: str) -> None:
         self.errors += 1
-        log.warning("request %d refused: %s", seq, msg)
+        self._refusals.log(logging.WARNING, "request %d refused: %s", seq, msg)  # rate-limited, clipped
         if self.metrics:
             self.metrics.bad_request(code)
         try:
@@ -158,7 +162,7 @@ class ControllerServer:
         give_up = time.monotonic() + t["hello_timeout_s"]
         while not self._stop:
             if time.monotonic() > give_up:
-                log.warning("dropping peer: %s", "no HELLO within %g s" % t["hello_timeout_s"] if hello is None
+                self._refusals.log(logging.WARNING, "dropping peer: %s", "no HELLO within %g s" % t["hello_timeout_s"] if hello is None
                             else "no request for %g s" % t["idle_timeout_s"])
                 return
             r = _readable_now(conn)
@@ -180,7 +184,7 @@ class ControllerServer:
                 self._send_error(conn, 0, exc.code, str(exc))
                 return  # framing is lost: drop this plant, accept the next
             except socket.timeout:
-                log.warning("dropping peer: a frame not complete within %g s", FRAME_COMPLETION_TIMEOUT_S)
+                self._refusals.log(logging.WARNING, "dropping peer: a frame not complete within %g s", FRAME_COMPLETION_TIMEOUT_S)
                 return
             except OSError as exc:
                 log.info("peer gone: %s", exc.strerror or exc.__class__.__name__)

@@ -47,6 +47,7 @@ import signal
 import numpy as np
 
 from khe_stage.daemon.encrypted.engines import PlantCrypto
+from khe_stage.daemon.ops import journal
 from khe_stage.daemon.plant import verdict
 from khe_stage.daemon.encrypted.matrix import DecPlusResult
 from khe_stage.daemon.net import protocol
@@ -190,6 +191,7 @@ class PlantLoop:
         self._backoff = self.backoff0
         self._next_connect = 0.0
         self._stop = False
+        self._journal = journal.RateLimited(log, burst=20, window_s=10.0, clock=lambda: self.clock.now())
         self.stopped_by: str | None = None
         self._interrupted: str | None = None  # what stopped the schedule before its last cycle
         self._link_up_at_end: bool | None = None
@@ -464,13 +466,21 @@ class PlantLoop:
         return ex
 
     # ---- the journal -------------------------------------------------------------------------
+    # One line per episode as it begins and ends, rate-limited (journal.RateLimited): a storm of
+    # short episodes on a bad day costs a few lines and a count, never a line per cycle.
+    @staticmethod
+    def _episode_what(ep) -> str:
+        c = ep.component
+        return ep.kind.value + (f" (i, j, θ) = ({c.i}, {c.j}, {c.theta}) at {c.where}" if c is not None else "")
+
     def _episode_started(self, ep) -> None:
-        what = f"{ep.kind.value}" + (f" {ep.component}" if ep.component else "")
-        log.warning("fault episode: %s from t = %.2f s (cycle %d)%s", what, ep.t_s, ep.first_k, " [detection ignored]" if ep.ignored else "")
+        what = self._episode_what(ep)
+        self._journal.log(logging.WARNING, "fault episode: %s from t = %.2f s (cycle %d)%s", what, ep.t_s, ep.first_k,
+                          " [detection ignored]" if ep.ignored else "")
 
     def _episode_ended(self, ep) -> None:
-        what = f"{ep.kind.value}" + (f" {ep.component}" if ep.component else "")
-        log.info("fault episode ended: %s, %d cycles from t = %.2f s", what, ep.cycles, ep.t_s)
+        what = self._episode_what(ep)
+        self._journal.log(logging.INFO, "fault episode ended: %s, %d cycles from t = %.2f s", what, ep.cycles, ep.t_s)
 
     # ---- the scheduler -----------------------------------------------------------------------
     def _report(self, rec: CycleRecord) -> None:

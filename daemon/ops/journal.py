@@ -1,0 +1,84 @@
+"""What the services say in the journal: priorities for journald, and lines that cannot flood it.
+
+**Priorities.** Under systemd, stderr goes to the journal; a line starting with ``<N>`` (the
+sd-daemon convention, syslog levels) is stored with priority N.  `configure` uses that format
+when stderr *is* the journal stream (``JOURNAL_STREAM`` names its device and inode, as
+systemd.exec(5) describes), and the usual timestamped format otherwise.
+
+**Rate limit.** `RateLimited` lets through at most ``burst`` lines of one kind per ``window_s``
+seconds; the rest are counted, and the next line that passes says how many were suppressed, so
+a storm of fault episodes or refused frames costs a few lines, never one per cycle.  Lines are
+also cut to `MAX_LINE_CHARS`, so that a peer's garbage cannot make one huge line.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+
+MAX_LINE_CHARS = 300
+SYSLOG_PRIORITY = {logging.CRITICAL: 2, logging.ERROR: 3, logging.WARNING: 4, logging.INFO: 6, logging.DEBUG: 7}
+
+
+def stderr_is_journal(environ=os.environ, stream=None) -> bool:
+    stream = sys.stderr if stream is None else stream
+    value = environ.get("JOURNAL_STREAM", "")
+    try:
+        dev, ino = (int(v) for v in value.split(":"))
+        st = os.fstat(stream.fileno())
+    except (ValueError, OSError, AttributeError):
+        return False
+    return st.st_dev == dev and st.st_ino == ino
+
+
+class JournalFormatter(logging.Formatter):
+    """``<N>logger: message``: journald adds the time; N is the syslog priority of the level."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = super().format(record)
+        prefix = f"<{SYSLOG_PRIORITY.get(record.levelno, 6)}>"
+        return "\n".join(prefix + line for line in text.splitlines() or [""])
+
+
+def configure(level: int) -> None:
+    """Logging to stderr for the CLI: journal priorities under systemd, timestamps elsewhere."""
+    handler = logging.StreamHandler(sys.stderr)
+    if stderr_is_journal():
+        handler.setFormatter(JournalFormatter("%(name)s: %(message)s"))
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+def clip(text: str, limit: int = MAX_LINE_CHARS) -> str:
+    text = str(text)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+class RateLimited:
+    """At most ``burst`` lines per ``window_s`` through ``logger``; the rest counted and reported."""
+
+    def __init__(self, logger: logging.Logger, burst: int = 10, window_s: float = 10.0, clock=time.monotonic):
+        self.logger, self.burst, self.window_s, self.clock = logger, burst, window_s, clock
+        self.window_start = -float("inf")
+        self.sent = 0
+        self.suppressed = 0
+
+    def log(self, level: int, msg: str, *args) -> bool:
+        """Log the line if the budget allows (True), else count it (False)."""
+        now = self.clock()
+        if now - self.window_start >= self.window_s:
+            self.window_start, self.sent = now, 0
+        if self.sent >= self.burst:
+            self.suppressed += 1
+            return False
+        self.sent += 1
+        text = clip(msg % args if args else msg)
+        if self.suppressed:
+            text += f" ({self.suppressed} similar lines suppressed before this one)"
+            self.suppressed = 0
+        self.logger.log(level, "%s", text)
+        return True
