@@ -192,6 +192,7 @@ class PlantLoop:
         self._next_connect = 0.0
         self._stop = False
         self._journal = journal.RateLimited(log, burst=20, window_s=10.0, clock=lambda: self.clock.now())
+        self._link_journal = journal.RateLimited(log, burst=10, window_s=10.0, clock=lambda: self.clock.now())
         self.stopped_by: str | None = None
         self._interrupted: str | None = None  # what stopped the schedule before its last cycle
         self._link_up_at_end: bool | None = None
@@ -222,7 +223,7 @@ class PlantLoop:
         try:
             self.link.connect(now + budget_s, first_cycle=first_cycle)
             self.first_cycle = first_cycle
-            log.info("connected to controller at %s", self.link.address)
+            self._link_journal.log(logging.INFO, "connected to controller at %s", self.link.address)
             self._last_connect_error = None
             self._backoff = self.backoff0
             return True
@@ -239,7 +240,7 @@ class PlantLoop:
             return False
 
     def _lost(self, why: str) -> None:
-        log.warning("controller connection lost: %s", why)
+        self._link_journal.log(logging.WARNING, "controller connection lost: %s", why)  # a flapping link: a few lines
         self.link.close()
         self._next_connect = self.now() + self._backoff
 
