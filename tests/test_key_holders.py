@@ -60,3 +60,41 @@ def test_the_snippets_make_two_accounts_and_a_private_socket_folder():
     for unit, user in (("khe-stage-daemon.service", "khe-stage-daemon"), ("khe-stage-controller.service", "khe-stage-ctl")):
         text = (REPO / "systemd" / unit).read_text()
         assert f"User={user}\n" in text and "Group=khe-stage\n" in text
+
+
+@needs_root
+@pytest.mark.skipif(shutil.which("systemd-sysusers") is None or shutil.which("systemd-tmpfiles") is None,
+                    reason="needs systemd-sysusers and systemd-tmpfiles")
+def test_the_readme_steps_in_order_in_a_scratch_root(tmp_path, small_keyset):
+    # README, "Running on the stage PC", steps 2 and 3, with --root so nothing touches this machine
+    root = Path(tempfile.mkdtemp(prefix="khe-root-"))
+    try:
+        os.chmod(root, 0o755)
+        for d in ("etc", "usr/lib/sysusers.d", "usr/lib/tmpfiles.d"):
+            (root / d).mkdir(parents=True)
+        shutil.copy(REPO / "systemd/khe-stage.sysusers.conf", root / "usr/lib/sysusers.d/khe-stage.conf")
+        shutil.copy(REPO / "systemd/khe-stage.tmpfiles.conf", root / "usr/lib/tmpfiles.d/khe-stage.conf")
+        subprocess.run(["systemd-sysusers", f"--root={root}"], check=True, capture_output=True)
+        subprocess.run(["systemd-tmpfiles", f"--root={root}", "--create"], check=True, capture_output=True)
+        users = {line.split(":")[0]: int(line.split(":")[2]) for line in (root / "etc/passwd").read_text().splitlines()}
+        groups = {line.split(":")[0]: line.split(":") for line in (root / "etc/group").read_text().splitlines()}
+        daemon_uid, ctl_uid = users["khe-stage-daemon"], users["khe-stage-ctl"]
+        shared_gid = int(groups["khe-stage"][2])
+        assert set(groups["khe-stage"][3].split(",")) == {"khe-stage-daemon", "khe-stage-ctl"}
+        run_dir = (root / "run/khe-stage").stat()
+        assert (run_dir.st_uid, run_dir.st_gid, run_dir.st_mode & 0o777) == (ctl_uid, shared_gid, 0o750)
+        # step 3: keys as root into the folder tmpfiles made, each secret handed to its user
+        keys = root / "etc/khe-stage/keys"
+        paths = keyfiles.write_keys(keys, *small_keyset)
+        os.chown(paths["skd"], daemon_uid, -1)
+        os.chown(paths["skh"], ctl_uid, -1)
+
+        def cat_as(uid, path):
+            return subprocess.run(["setpriv", f"--reuid={uid}", f"--regid={shared_gid}", "--clear-groups", "cat", str(path)],
+                                  capture_output=True, text=True, timeout=30).returncode
+
+        assert cat_as(ctl_uid, paths["skh"]) == 0 and cat_as(ctl_uid, paths["pk"]) == 0
+        assert cat_as(ctl_uid, paths["skd"]) != 0  # the controller's account cannot open sk_d
+        assert cat_as(daemon_uid, paths["skd"]) == 0
+    finally:
+        shutil.rmtree(root)
