@@ -8,8 +8,8 @@ import yaml
 from helpers import CONFIG
 
 
-def test_experiment_writes_logs_figures_and_report(tmp_path):
-    # A copy of the shipped configs with their keys in tmp_path; the attack scenarios beside them.
+def shipped_copies(tmp_path):
+    """A copy of the shipped configs with their keys in tmp_path; the attack scenarios beside them."""
     for name in ("sim-dob-pid.yaml", "sim-pid.yaml", "attack-case1.yaml", "attack-case2.yaml"):
         doc = yaml.safe_load((CONFIG / name).read_text())
         if "keys" in doc:
@@ -18,19 +18,54 @@ def test_experiment_writes_logs_figures_and_report(tmp_path):
             doc["daemon"]["realtime"] = {}
             doc["controller_process"] = {"realtime": {}}
         (tmp_path / name).write_text(yaml.safe_dump(doc))
+    return tmp_path / "sim-dob-pid.yaml"
+
+
+def experiment(*args):
+    return subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "experiment", *map(str, args)],
+                          capture_output=True, text=True, timeout=180)
+
+
+def test_experiment_writes_logs_figures_and_report(tmp_path):
+    cfg = shipped_copies(tmp_path)
     out = tmp_path / "out"
-    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "experiment", "--config", str(tmp_path / "sim-dob-pid.yaml"),
-                        "--out", str(out), "--only", "tracking_dob_pid,case1_detect", "--duration", "5.5"],
-                       capture_output=True, text=True, timeout=180)
-    assert r.returncode == 0, r.stderr
-    assert "[1/2] tracking_dob_pid" in r.stderr and "[2/2] case1_detect" in r.stderr  # progress
+    r = experiment("--config", cfg, "--out", out, "--only", "case1_detect,case1_ignore", "--duration", "5.5")
     summaries = json.loads((out / "experiment.json").read_text())
-    assert set(summaries) == {"tracking_dob_pid", "case1_detect"}
-    assert summaries["tracking_dob_pid"]["detections"] == []
+    assert set(summaries) == {"case1_detect", "case1_ignore"}
+    verdicts = {name: sm["verdict"] for name, sm in summaries.items()}
+    # exit 0 when every run is valid, else 3 after writing everything (a busy host misses periods)
+    assert r.returncode == (0 if set(verdicts.values()) == {"ok"} else 3), (verdicts, r.stderr)
+    assert "[1/2] case1_detect (5.5 s; about 11 s of runs left)" in r.stderr and "[2/2] case1_ignore" in r.stderr  # progress
     dets = summaries["case1_detect"]["detections"]
     assert dets and 5.0 <= dets[0]["t"] <= 5.05 and all(d["component"] == [6, 1, 2] for d in dets)
     report = (out / "report.md").read_text()
-    assert "| case1: components named | Ψ61^2 (eval) | Ψ61^2 |" in report
+    if verdicts["case1_detect"] == "ok":
+        assert "| case1: components named | Ψ61^2 (eval) | Ψ61^2 |" in report
+    else:  # an invalid run's numbers never stand beside the paper's
+        assert "| case1: first detection (s) | — (invalid run" in report
+    assert "| case1_detect | " + ("ok" if verdicts["case1_detect"] == "ok" else "invalid: ") in report
     for fig in ("fig_attacks.png", "fig_error_symbols.png"):
         assert (out / fig).read_bytes()[:4] == b"\x89PNG" and f"![{fig}]({fig})" in report
-    assert (out / "case1_detect" / "log.csv").exists() and (out / "tracking_dob_pid" / "summary.json").exists()
+    assert (out / "case1_detect" / "log.csv").exists() and (out / "case1_ignore" / "summary.json").exists()
+
+
+def test_the_cli_refuses_what_cannot_give_results(tmp_path):
+    cfg = shipped_copies(tmp_path)
+    r = experiment("--config", cfg, "--out", tmp_path / "o", "--only", "foo")
+    assert r.returncode == 2 and "--only: unknown run foo; the runs are tracking_dob_pid, tracking_pid, case1_detect" in r.stderr
+    r = experiment("--config", cfg, "--out", tmp_path / "o", "--duration", "4")
+    assert r.returncode == 2 and "--duration 4 s is too short: tracking_dob_pid needs 10 s for the ρ window" in r.stderr
+    assert "case1_detect needs 5.5 s: its attack window starts at 5 s" in r.stderr
+    r = experiment("--config", cfg, "--out", tmp_path / "o", "--only", "case2_detect", "--duration", "5.4")
+    assert r.returncode == 2 and "case2_detect needs 5.5 s" in r.stderr and "tracking" not in r.stderr
+    assert not (tmp_path / "o").exists()  # refused before anything ran
+
+
+def test_a_log_with_no_error_symbols_loads_and_maps(tmp_path):
+    from khe_stage.tools import experiment as ex
+
+    (tmp_path / "log.csv").write_text("k,t_s,bottoms,fault,u_a\n0,0.0,,,0.5\n1,0.01,,,0.4\n")
+    log = ex._load_log(tmp_path / "log.csv")  # an all-empty text column stays text (it crashed as floats)
+    assert log["bottoms"] == ["", ""] and log["u_a"] == [0.5, 0.4]
+    comps, grid = ex._error_symbol_map(log, 2)
+    assert len(comps) == 14 and all(v == 0 for row in grid for v in row)

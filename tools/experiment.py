@@ -23,6 +23,8 @@ from pathlib import Path
 
 from khe_stage.daemon.ops import config
 from khe_stage.daemon.errors import UserError
+from khe_stage.daemon.plant import verdict
+
 from .run_cmd import run, run_folder
 
 PAPER = {"rho_dob_pid": 2.669e-3, "rho_pid": 3.737e-3, "detection_t_s": 5.00,
@@ -58,7 +60,25 @@ def _runs(dob_cfg: dict, pid_cfg: dict, config_dir: Path) -> list[tuple[str, dic
     ]
 
 
+TEXT_COLUMNS = {"fault", "fault_phase", "fault_components", "fault_detail", "faults", "bottoms"}
+
+
+DETECTION_MARGIN_S = 0.5  # an attack run must go on this long past its window's start
+
+
+def shortest_duration(name: str, cfg: dict, attack: str | None) -> tuple[float, str]:
+    """The shortest run that still gives this run's result, and why: a tracking run needs the ρ
+    window (1000 periods); an attack run its window's start plus `DETECTION_MARGIN_S`."""
+    if attack is None:
+        need = 1000 * cfg["controller"]["Ts"]
+        return need, f"{name} needs {need:g} s for the ρ window (periods 200…999)"
+    a = config.load(attack, scenario=True)["attack"]
+    need = a["t0_s"] + DETECTION_MARGIN_S
+    return need, f"{name} needs {need:g} s: its attack window starts at {a['t0_s']:g} s ({attack})"
+
+
 def _load_log(path: Path) -> dict:
+    """The log's columns: text columns as strings (an all-empty one too), the rest as floats."""
     cols: dict = {}
     with open(path) as fh:
         for row in csv.DictReader(fh):
@@ -66,6 +86,9 @@ def _load_log(path: Path) -> dict:
                 cols.setdefault(k, []).append(v)
     num = {}
     for k, vals in cols.items():
+        if k in TEXT_COLUMNS:
+            num[k] = [v or "" for v in vals]
+            continue
         try:
             num[k] = [float(v) if v not in ("", None) else float("nan") for v in vals]
         except ValueError:
@@ -165,8 +188,10 @@ def figures(out: Path, logs: dict) -> list[str]:
     return made
 
 
-def _num(v) -> str:
-    return "— (run shorter than 10 s)" if v is None else f"{v:.4g}"
+def _num(v, digits: int | None = None) -> str:
+    if v is None:
+        return "— (run shorter than 10 s)" if digits is None else "—"
+    return f"{v:.4g}" if digits is None else f"{v:.{digits}f}"
 
 
 def _first_detection(summary: dict):
@@ -174,52 +199,83 @@ def _first_detection(summary: dict):
     return (min(d["t"] for d in dets), sorted({tuple(d["component"]) + (d["where"],) for d in dets})) if dets else (None, [])
 
 
+INVALID = "— (invalid run: see the table below)"
+
+
 def report(out: Path, summaries: dict, logs: dict, made: list[str]) -> None:
+    """report.md: this experiment's numbers beside the paper's, only for runs judged valid."""
     lines = ["# khe-stage experiment report", "",
-             "Simulated stage, real-time runs, controller in its own process. Paper values from Aizawa, Emura, Kogiso.", "",
+             "Simulated stage, real-time runs, controller in its own process. Paper values from Aizawa, Emura, Kogiso.",
+             "A run whose verdict is not `ok` (too many missed periods, a lost controller, a crash) shows no numbers here.", "",
              "| quantity | this run | paper |", "| --- | --- | --- |"]
     s = summaries
+    valid = {name for name, sm in s.items() if sm.get("verdict") == "ok"}
+
+    def cell(name, text):
+        return text if name in valid else INVALID
+
     if "tracking_dob_pid" in s:
-        lines.append(f"| ρ(e), encrypted DOB-PID (m) | {_num(s['tracking_dob_pid']['rho'])} | {PAPER['rho_dob_pid']:.4g} |")
+        lines.append(f"| ρ(e), encrypted DOB-PID (m) | {cell('tracking_dob_pid', _num(s['tracking_dob_pid'].get('rho')))} | {PAPER['rho_dob_pid']:.4g} |")
     if "tracking_pid" in s:
-        lines.append(f"| ρ(e), encrypted PID (m) | {_num(s['tracking_pid']['rho'])} | {PAPER['rho_pid']:.4g} |")
+        lines.append(f"| ρ(e), encrypted PID (m) | {cell('tracking_pid', _num(s['tracking_pid'].get('rho')))} | {PAPER['rho_pid']:.4g} |")
     for name, label in (("tracking_dob_pid", "DOB-PID"), ("tracking_pid", "PID")):
         if name in logs:
             lg = logs[name]
             q = [abs(a - b) for a, b in zip(lg["u_plain_a"], lg["u_check_a"]) if a == a and b == b]
             if q:
-                lines.append(f"| max \|u − ǔ\| (quantization), encrypted {label} (A) | {max(q):.3g} | 10⁻¹⁵ range |")
-    if "tracking_dob_pid" in s and "tracking_pid" in s and s["tracking_dob_pid"]["rho"] and s["tracking_pid"]["rho"]:
+                lines.append(f"| max \\|u − ǔ\\| (quantization), encrypted {label} (A) | {cell(name, f'{max(q):.3g}')} | 10⁻¹⁵ range |")
+    if {"tracking_dob_pid", "tracking_pid"} <= valid and s["tracking_dob_pid"]["rho"] and s["tracking_pid"]["rho"]:
         lines.append(f"| ratio DOB-PID / PID | {s['tracking_dob_pid']['rho'] / s['tracking_pid']['rho']:.3f} | "
                      f"{PAPER['rho_dob_pid'] / PAPER['rho_pid']:.3f} |")
     for case in ("case1", "case2"):
         name = f"{case}_detect"
         if name in s:
-            t, comps = _first_detection(s[name])
-            named = ", ".join(f"Ψ{i}{j}^{th} ({w})" for i, j, th, w in comps) or "none"
             pc = PAPER[case]
-            lines.append(f"| {case}: first detection (s) | {t if t is None else f'{t:.2f}'} | {PAPER['detection_t_s']:.2f} |")
-            lines.append(f"| {case}: components named | {named} | Ψ{pc[0]}{pc[1]}^{pc[2]} |")
-            lg = logs[name]
-            window = [u for t_, u in zip(lg["t_s"], lg["u_a"]) if 5.0 <= t_ < 10.0]
-            lines.append(f"| {case}: cycles in 5–10 s with u = 0 A | {sum(1 for u in window if u == 0.0)} of {len(window)} | all |")
+            if name in valid:
+                t, comps = _first_detection(s[name])
+                named = ", ".join(f"Ψ{i}{j}^{th} ({w})" for i, j, th, w in comps) or "none"
+                lines.append(f"| {case}: first detection (s) | {t if t is None else f'{t:.2f}'} | {PAPER['detection_t_s']:.2f} |")
+                lines.append(f"| {case}: components named | {named} | Ψ{pc[0]}{pc[1]}^{pc[2]} |")
+                lg = logs[name]
+                window = [u for t_, u in zip(lg["t_s"], lg["u_a"]) if 5.0 <= t_ < 10.0]
+                lines.append(f"| {case}: cycles in 5–10 s with u = 0 A | {sum(1 for u in window if u == 0.0)} of {len(window)} | all |")
+            else:
+                lines.append(f"| {case}: first detection (s) | {INVALID} | {PAPER['detection_t_s']:.2f} |")
         name = f"{case}_ignore"
-        if name in logs:
+        if name in s:
+            if name not in valid:
+                lines.append(f"| {case}, detection ignored | {INVALID} | |")
+                continue
             lg = logs[name]
             dev = max((abs(y - r) for t_, y, r in zip(lg["t_s"], lg["y_m"], lg["r_m"]) if t_ >= 5.0), default=float("nan"))
-            stop = next((t_ for t_, f in zip(lg["t_s"], lg["fault"]) if t_ >= 5.0 and isinstance(f, str) and f.startswith("bounds")), None)
+            stop = next((t_ for t_, f in zip(lg["t_s"], lg["fault"]) if t_ >= 5.0 and f.startswith("bounds")), None)
             lines.append(f"| {case}, detection ignored: max \\|r − y\\| after 5 s (m) | {dev:.4g} | "
                          f"{'unstable, E-stop at 5.32 s' if case == 'case2' else 'degraded tracking'} |")
             if stop is not None:
                 lines.append(f"| {case}, detection ignored: bounds tripped (fail-safe, like the E-stop) at (s) | {stop:.2f} | 5.32 |")
-    lines += ["", "Per-run timing (this machine):", "", "| run | cycles | deadline misses | latency p99 (ms) | cycle p99 (ms) |",
-              "| --- | --- | --- | --- | --- |"]
+    lines += ["", "Per-run timing and verdict (this machine; zeroing by design, ⊥ in an attack window or the bounds stop of a "
+              "'detection ignored' run, does not make a run invalid):", "",
+              "| run | verdict | cycles | missed periods | zeroed cycles (by reason) | latency p99 (ms) | cycle p99 (ms) |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
     for name, sm in s.items():
-        lines.append(f"| {name} | {sm['cycles']} | {sm['deadline_misses']} | {sm['latency_ms']['p99']:.2f} | {sm['cycle_ms']['p99']:.2f} |")
+        if sm.get("crashed"):
+            lines.append(f"| {name} | {_verdict_cell(sm)} | — | — | — | — | — |")
+            continue
+        reasons = ", ".join(f"{k} {v}" for k, v in sm["zeroed_by_reason"].items())
+        lines.append(f"| {name} | {_verdict_cell(sm)} | {sm['cycles']} | {sm['deadline_misses']} | {sm['zeroed_cycles']}"
+                     f"{f' ({reasons})' if reasons else ''} | {_num(sm['latency_ms']['p99'], 2)} | {_num(sm['cycle_ms']['p99'], 2)} |")
     lines.append("")
     for f in made:
         lines += [f"![{f}]({f})", ""]
     (out / "report.md").write_text("\n".join(lines) + "\n")
+
+
+def _verdict_cell(sm: dict) -> str:
+    if sm.get("crashed"):
+        return f"crashed: {sm['error']}"
+    if sm.get("verdict") == "ok":
+        return "ok"
+    return "invalid: " + "; ".join(r["detail"] for r in sm.get("verdict_reasons", []))
 
 
 def main(args) -> int:
@@ -227,22 +283,49 @@ def main(args) -> int:
     dob = config.load(cfg_path)
     pid = config.load(args.pid_config or cfg_path.parent / "sim-pid.yaml")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     plan = _runs(dob, pid, cfg_path.parent)  # the attack scenarios live beside the configs
     if args.only:
-        keep = set(args.only.split(","))
+        keep = [name.strip() for name in args.only.split(",") if name.strip()]
+        unknown = [name for name in keep if name not in {p[0] for p in plan}]
+        if unknown or not keep:
+            raise UserError(f"--only: unknown run {', '.join(unknown) or '(none given)'}; the runs are {', '.join(p[0] for p in plan)}")
         plan = [p for p in plan if p[0] in keep]
+    needs = [shortest_duration(name, cfg, attack) for name, cfg, attack in plan]
+    if args.duration is not None:
+        short = [why for need, why in needs if args.duration < need - 1e-9]
+        if short:
+            raise UserError(f"--duration {args.duration:g} s is too short: " + "; ".join(short))
+    try:
+        import matplotlib  # noqa: F401  (said before an hour of runs, not after)
+    except ImportError:
+        raise UserError("the experiment's figures need matplotlib: pip install 'khe-stage[plot]'") from None
+    out.mkdir(parents=True, exist_ok=True)
+    durations = [args.duration if args.duration is not None else cfg["reference"]["duration_s"] for _, cfg, _ in plan]
     summaries, logs = {}, {}
-    for n, (name, cfg, attack) in enumerate(plan, 1):
-        print(f"[{n}/{len(plan)}] {name} ...", file=sys.stderr, flush=True)
+    for n, ((name, cfg, attack), seconds) in enumerate(zip(plan, durations), 1):
+        left = sum(durations[n - 1:])
+        print(f"[{n}/{len(plan)}] {name} ({seconds:g} s; about {left:.0f} s of runs left) ...", file=sys.stderr, flush=True)
         cfg = copy.deepcopy(cfg)
         # an experiment owns its run folders: a rerun replaces each run whole (run_folder, force)
-        summaries[name] = run(cfg, run_folder(out / name, force=True), duration=args.duration, attack=attack)
-        logs[name] = _load_log(out / name / "log.csv")
+        folder = run_folder(out / name, force=True)
+        try:
+            summaries[name] = run(cfg, folder, duration=args.duration, attack=attack)
+        except Exception as exc:  # noqa: BLE001 - one run's crash is reported; the others still run
+            summaries[name] = {"crashed": True, "error": f"{type(exc).__name__}: {exc}", "verdict": "invalid",
+                               "verdict_reasons": [{"reason": "failed", "detail": f"crashed: {exc}"}]}
+            print(f"      crashed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+            continue
+        if (folder / "log.csv").exists():
+            logs[name] = _load_log(folder / "log.csv")
         sm = summaries[name]
-        print(f"      ρ = {sm['rho']}, zeroed {sm['zeroed_cycles']}, detections {len(sm['detections'])}", file=sys.stderr, flush=True)
+        print(f"      ρ = {sm['rho']}, zeroed {sm['zeroed_cycles']}, detections {len(sm['detections'])}, "
+              f"verdict {_verdict_cell(sm)}", file=sys.stderr, flush=True)
     made = figures(out, logs)
     report(out, summaries, logs, made)
     (out / "experiment.json").write_text(json.dumps(summaries, indent=1) + "\n")
     print(f"report: {out / 'report.md'}")
+    invalid = [name for name, sm in summaries.items() if sm.get("verdict") != "ok"]
+    if invalid:
+        print(f"invalid runs: {', '.join(invalid)} (report.md says why)", file=sys.stderr)
+        return verdict.EXIT_INVALID
     return 0
