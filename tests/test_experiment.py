@@ -69,3 +69,18 @@ def test_a_log_with_no_error_symbols_loads_and_maps(tmp_path):
     assert log["bottoms"] == ["", ""] and log["u_a"] == [0.5, 0.4]
     comps, grid = ex._error_symbol_map(log, 2)
     assert len(comps) == 14 and all(v == 0 for row in grid for v in row)
+
+
+def test_repeats_get_their_own_folders_and_a_repeatability_table(tmp_path):
+    cfg = shipped_copies(tmp_path)
+    out = tmp_path / "out"
+    r = experiment("--config", cfg, "--out", out, "--only", "case1_detect", "--duration", "5.5", "--repeat", "2")
+    reps = json.loads((out / "repeats.json").read_text())
+    assert r.returncode in (0, 3), r.stderr and len(reps["case1_detect"]) == 2
+    assert "[2/2] case1_detect, repeat 2/2" in r.stderr
+    for k in (1, 2):
+        assert (out / "case1_detect" / f"repeat-{k}" / "summary.json").exists()
+    report = (out / "report.md").read_text()
+    valid = sum(sm["verdict"] == "ok" for sm in reps["case1_detect"])
+    assert f"| case1_detect | {valid} of 2 |" in report
+    assert "| revision |" in report and "| command | `khe-stage experiment --config" in report and "| KHE kernel |" in report

@@ -37,6 +37,8 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--only", help="comma-separated subset of runs (default: all six)")
     p.add_argument("--duration", type=float, help="seconds per run (default: reference.duration_s, the paper's 10 s)")
+    p.add_argument("--repeat", type=int, default=1, help="run each configuration N times (DIR/<run>/repeat-K), and report "
+                   "mean, standard deviation and min–max of ρ and of missed periods")
 
 
 def _runs(dob_cfg: dict, pid_cfg: dict, config_dir: Path) -> list[tuple[str, dict, str | None]]:
@@ -202,12 +204,51 @@ def _first_detection(summary: dict):
 INVALID = "— (invalid run: see the table below)"
 
 
-def report(out: Path, summaries: dict, logs: dict, made: list[str]) -> None:
+def context(args) -> dict:
+    """What a reader needs to place the numbers: machine, revision, command, settings."""
+    import os
+    import platform
+    import shlex
+    import subprocess
+
+    from khe_stage.daemon.khe import kernel
+
+    rev = "unknown (not run from a git checkout)"
+    try:
+        r = subprocess.run(["git", "-C", str(Path(args.config).resolve().parent), "describe", "--always", "--dirty", "--tags"],
+                           capture_output=True, text=True, timeout=10)
+        if r.returncode == 0 and r.stdout.strip():
+            rev = r.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"machine": f"{platform.node()}: {platform.platform()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+            "revision": rev, "command": "khe-stage " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+            "config": str(Path(args.config).resolve()), "kernel": kernel.name()}
+
+
+def _mean_std_range(values: list[float]) -> str:
+    import statistics
+
+    if not values:
+        return "— | — | —"
+    std = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{statistics.mean(values):.4g} | {std:.2g} | {min(values):.4g}–{max(values):.4g}"
+
+
+def report(out: Path, summaries: dict, logs: dict, made: list[str], repeats: dict | None = None, ctx: dict | None = None) -> None:
     """report.md: this experiment's numbers beside the paper's, only for runs judged valid."""
     lines = ["# khe-stage experiment report", "",
              "Simulated stage, real-time runs, controller in its own process. Paper values from Aizawa, Emura, Kogiso.",
-             "A run whose verdict is not `ok` (too many missed periods, a lost controller, a crash) shows no numbers here.", "",
-             "| quantity | this run | paper |", "| --- | --- | --- |"]
+             "A run whose verdict is not `ok` (too many missed periods, a lost controller, a crash) shows no numbers here.", ""]
+    if ctx:
+        first = next((sm for sm in summaries.values() if not sm.get("crashed")), {})
+        rt = first.get("realtime") or {}
+        applied = (f"daemon {'SCHED_FIFO' if rt.get('fifo') else 'SCHED_OTHER'}, {rt.get('wait', '?')} waits"
+                   + (f", refused: {', '.join(rt['refused'])}" if rt.get("refused") else "")) if rt else "—"
+        lines += ["| context | |", "| --- | --- |", f"| machine | {ctx['machine']} |", f"| revision | {ctx['revision']} |",
+                  f"| command | `{ctx['command']}` |", f"| config | {ctx['config']} |", f"| key length | {first.get('key_bits', '—')} bits |",
+                  f"| KHE kernel | {ctx['kernel']} |", f"| realtime applied | {applied} |", ""]
+    lines += ["| quantity | this run | paper |", "| --- | --- | --- |"]
     s = summaries
     valid = {name for name, sm in s.items() if sm.get("verdict") == "ok"}
 
@@ -253,17 +294,31 @@ def report(out: Path, summaries: dict, logs: dict, made: list[str]) -> None:
                          f"{'unstable, E-stop at 5.32 s' if case == 'case2' else 'degraded tracking'} |")
             if stop is not None:
                 lines.append(f"| {case}, detection ignored: bounds tripped (fail-safe, like the E-stop) at (s) | {stop:.2f} | 5.32 |")
-    lines += ["", "Per-run timing and verdict (this machine; zeroing by design, ⊥ in an attack window or the bounds stop of a "
-              "'detection ignored' run, does not make a run invalid):", "",
-              "| run | verdict | cycles | missed periods | zeroed cycles (by reason) | latency p99 (ms) | cycle p99 (ms) |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += ["", f"Per-run timing and verdict ({'the first repeat, ' if repeats else ''}this machine; zeroing by design, ⊥ in an "
+              "attack window or the bounds stop of a 'detection ignored' run, does not make a run invalid):", "",
+              "| run | verdict | ρ(e) (m) | first detection (s), components | cycles | missed periods | zeroed cycles (by reason) "
+              "| latency p99 (ms) | cycle p99 (ms) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, sm in s.items():
         if sm.get("crashed"):
-            lines.append(f"| {name} | {_verdict_cell(sm)} | — | — | — | — | — |")
+            lines.append(f"| {name} | {_verdict_cell(sm)} | — | — | — | — | — | — | — |")
             continue
         reasons = ", ".join(f"{k} {v}" for k, v in sm["zeroed_by_reason"].items())
-        lines.append(f"| {name} | {_verdict_cell(sm)} | {sm['cycles']} | {sm['deadline_misses']} | {sm['zeroed_cycles']}"
-                     f"{f' ({reasons})' if reasons else ''} | {_num(sm['latency_ms']['p99'], 2)} | {_num(sm['cycle_ms']['p99'], 2)} |")
+        t, comps = _first_detection(sm)
+        det = "none" if t is None else f"{t:.2f}: " + ", ".join(f"Ψ{i}{j}^{th}" for i, j, th, _ in comps)
+        lines.append(f"| {name} | {_verdict_cell(sm)} | {_num(sm.get('rho'), None) if sm.get('rho') is not None else '—'} | {det} "
+                     f"| {sm['cycles']} | {sm['deadline_misses']} | {sm['zeroed_cycles']}{f' ({reasons})' if reasons else ''} "
+                     f"| {_num(sm['latency_ms']['p99'], 2)} | {_num(sm['cycle_ms']['p99'], 2)} |")
+    if repeats:
+        lines += ["", f"Repeatability over {max(len(v) for v in repeats.values())} repeats (valid ones only; "
+                  "mean | standard deviation | min–max):", "",
+                  "| run | valid repeats | ρ(e) (m) mean | std | min–max | missed periods mean | std | min–max |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for name, sms in repeats.items():
+            ok = [sm for sm in sms if sm.get("verdict") == "ok"]
+            rhos = [sm["rho"] for sm in ok if sm.get("rho") is not None]
+            misses = [float(sm["deadline_misses"]) for sm in ok]
+            lines.append(f"| {name} | {len(ok)} of {len(sms)} | {_mean_std_range(rhos)} | {_mean_std_range(misses)} |")
     lines.append("")
     for f in made:
         lines += [f"![{f}]({f})", ""]
@@ -300,31 +355,41 @@ def main(args) -> int:
     except ImportError:
         raise UserError("the experiment's figures need matplotlib: pip install 'khe-stage[plot]'") from None
     out.mkdir(parents=True, exist_ok=True)
+    if args.repeat < 1:
+        raise UserError(f"--repeat {args.repeat}: give 1 or more")
     durations = [args.duration if args.duration is not None else cfg["reference"]["duration_s"] for _, cfg, _ in plan]
-    summaries, logs = {}, {}
-    for n, ((name, cfg, attack), seconds) in enumerate(zip(plan, durations), 1):
-        left = sum(durations[n - 1:])
-        print(f"[{n}/{len(plan)}] {name} ({seconds:g} s; about {left:.0f} s of runs left) ...", file=sys.stderr, flush=True)
-        cfg = copy.deepcopy(cfg)
-        # an experiment owns its run folders: a rerun replaces each run whole (run_folder, force)
-        folder = run_folder(out / name, force=True)
-        try:
-            summaries[name] = run(cfg, folder, duration=args.duration, attack=attack)
-        except Exception as exc:  # noqa: BLE001 - one run's crash is reported; the others still run
-            summaries[name] = {"crashed": True, "error": f"{type(exc).__name__}: {exc}", "verdict": "invalid",
-                               "verdict_reasons": [{"reason": "failed", "detail": f"crashed: {exc}"}]}
-            print(f"      crashed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
-            continue
-        if (folder / "log.csv").exists():
-            logs[name] = _load_log(folder / "log.csv")
-        sm = summaries[name]
-        print(f"      ρ = {sm['rho']}, zeroed {sm['zeroed_cycles']}, detections {len(sm['detections'])}, "
-              f"verdict {_verdict_cell(sm)}", file=sys.stderr, flush=True)
+    summaries, logs, repeats = {}, {}, {}
+    total = len(plan) * args.repeat
+    done = 0
+    for rep in range(1, args.repeat + 1):
+        for (name, cfg, attack), seconds in zip(plan, durations):
+            done += 1
+            left = seconds + sum(durations) * (args.repeat - rep) + sum(durations[[p[0] for p in plan].index(name) + 1:])
+            label = name if args.repeat == 1 else f"{name}, repeat {rep}/{args.repeat}"
+            print(f"[{done}/{total}] {label} ({seconds:g} s; about {left:.0f} s of runs left) ...", file=sys.stderr, flush=True)
+            # an experiment owns its run folders: a rerun replaces each run whole (run_folder, force)
+            folder = run_folder(out / name if args.repeat == 1 else out / name / f"repeat-{rep}", force=True)
+            try:
+                sm = run(copy.deepcopy(cfg), folder, duration=args.duration, attack=attack)
+            except Exception as exc:  # noqa: BLE001 - one run's crash is reported; the others still run
+                sm = {"crashed": True, "error": f"{type(exc).__name__}: {exc}", "verdict": "invalid",
+                      "verdict_reasons": [{"reason": "failed", "detail": f"crashed: {exc}"}]}
+                print(f"      crashed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+            else:
+                print(f"      ρ = {sm['rho']}, zeroed {sm['zeroed_cycles']}, detections {len(sm['detections'])}, "
+                      f"verdict {_verdict_cell(sm)}", file=sys.stderr, flush=True)
+            repeats.setdefault(name, []).append(sm)
+            if rep == 1:  # the report's tables and the figures come from the first repeat
+                summaries[name] = sm
+                if (folder / "log.csv").exists():
+                    logs[name] = _load_log(folder / "log.csv")
     made = figures(out, logs)
-    report(out, summaries, logs, made)
+    report(out, summaries, logs, made, repeats if args.repeat > 1 else None, context(args))
     (out / "experiment.json").write_text(json.dumps(summaries, indent=1) + "\n")
+    if args.repeat > 1:
+        (out / "repeats.json").write_text(json.dumps(repeats, indent=1) + "\n")
     print(f"report: {out / 'report.md'}")
-    invalid = [name for name, sm in summaries.items() if sm.get("verdict") != "ok"]
+    invalid = sorted({name for name, sms in repeats.items() for sm in sms if sm.get("verdict") != "ok"})
     if invalid:
         print(f"invalid runs: {', '.join(invalid)} (report.md says why)", file=sys.stderr)
         return verdict.EXIT_INVALID
