@@ -3,6 +3,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 import yaml
 
 from helpers import CONFIG
@@ -67,8 +68,51 @@ def test_a_log_with_no_error_symbols_loads_and_maps(tmp_path):
     (tmp_path / "log.csv").write_text("k,t_s,bottoms,fault,u_a\n0,0.0,,,0.5\n1,0.01,,,0.4\n")
     log = ex._load_log(tmp_path / "log.csv")  # an all-empty text column stays text (it crashed as floats)
     assert log["bottoms"] == ["", ""] and log["u_a"] == [0.5, 0.4]
-    comps, grid = ex._error_symbol_map(log, 2)
-    assert len(comps) == 14 and all(v == 0 for row in grid for v in row)
+    assert ex.error_symbol_marks(log, 2) == ([], [])
+
+
+def _synthetic_log(n=600, skip=(520, 521, 522), bottoms_at=(500, 530), theta=2, comp="6.1"):
+    """A run's log columns: cycles 0…n−1 at 10 ms, some periods skipped (no row), ⊥ at given cycles."""
+    ks = [k for k in range(n) if k not in skip]
+    col = {"t_s": [0.01 * k for k in ks], "r_m": [0.02] * len(ks), "y_m": [0.02 - 1e-4] * len(ks), "u_a": [0.1] * len(ks),
+           "e_m": [1e-4] * len(ks), "dhat_a": [0.01] * len(ks), "u_plain_a": [0.1] * len(ks), "u_check_a": [0.1] * len(ks),
+           "enc_y1": [5.0] * len(ks), "enc_y2": [7.0] * len(ks)}
+    col["bottoms"] = [f"{comp}.{theta}@eval" if k in bottoms_at else "" for k in ks]
+    col["fault"] = ["bottom" if k in bottoms_at else "" for k in ks]
+    return col
+
+
+def test_figures_are_fit_for_a_paper():
+    from khe_stage.tools import experiment as ex
+
+    logs = {name: _synthetic_log() for name in ("tracking_dob_pid", "tracking_pid", "case1_detect", "case1_ignore",
+                                                 "case2_detect", "case2_ignore")}
+    logs["case2_detect"] = _synthetic_log(comp="5.5")
+    figs = ex.build_figures(logs, {n: (5.0, 10.0) for n in logs if n.startswith("case")})
+    assert set(figs) == {"fig_tracking.png", "fig_attacks.png", "fig_error_symbols.png"}
+    for name, fig in figs.items():
+        axes = fig.axes
+        labels = [a.get_title().split(" ")[0] for a in axes]
+        assert sorted(labels) == [f"({chr(ord('a') + n)})" for n in range(len(axes))], (name, labels)  # each once
+        for a in axes:
+            assert "(s)" in a.get_xlabel() and a.get_ylabel(), (name, a.get_title())  # units on every axis
+            legend = a.get_legend()
+            assert legend is not None and all(t.get_text() for t in legend.get_texts()), (name, a.get_title())
+            lines = [ln for ln in a.get_lines() if not ln.get_label().startswith("_")]
+            styles = [(ln.get_color(), ln.get_linestyle()) for ln in lines if ln.get_linestyle() not in ("None", "")]
+            assert len(styles) == len(set(styles)), (name, a.get_title())  # no series drawn like another
+        plt_text = [a.get_title() for a in axes]
+        if name != "fig_tracking.png":
+            for a in axes:  # the attack window is shaded and in the legend
+                assert a.patches and "attack window" in [t.get_text() for t in a.get_legend().get_texts()]
+        if name == "fig_error_symbols.png":
+            assert any("$\\bar{\\Psi}" in t for t in plt_text)  # mathtext, not a literal Ψ^1
+            marks = [ln for a in axes for ln in a.get_lines() if ln.get_label() == "⊥ reported"]
+            xs = sorted(x for ln in marks for x in ln.get_xdata())
+            # by time: the ⊥ of cycle 530 is at 5.30 s although three periods before it were skipped
+            assert xs == pytest.approx(sorted([5.0, 5.3] * 2))
+    tracking = figs["fig_tracking.png"].axes[0]
+    assert "reference $r$" in [t.get_text() for t in tracking.get_legend().get_texts()]  # r drawn with y
 
 
 def test_repeats_get_their_own_folders_and_a_repeatability_table(tmp_path):
@@ -76,7 +120,8 @@ def test_repeats_get_their_own_folders_and_a_repeatability_table(tmp_path):
     out = tmp_path / "out"
     r = experiment("--config", cfg, "--out", out, "--only", "case1_detect", "--duration", "5.5", "--repeat", "2")
     reps = json.loads((out / "repeats.json").read_text())
-    assert r.returncode in (0, 3), r.stderr and len(reps["case1_detect"]) == 2
+    assert r.returncode in (0, 3), r.stderr
+    assert len(reps["case1_detect"]) == 2
     assert "[2/2] case1_detect, repeat 2/2" in r.stderr
     for k in (1, 2):
         assert (out / "case1_detect" / f"repeat-{k}" / "summary.json").exists()

@@ -98,95 +98,141 @@ def _load_log(path: Path) -> dict:
     return num
 
 
-def _error_symbol_map(log: dict, theta: int):
-    """rows: components 51…57, 61…67 (row i, column j of Φ); cells 1 where ⊥ was reported."""
-    comps = [(i, j) for i in (5, 6) for j in range(1, 8)]
-    grid = [[0] * len(log["t_s"]) for _ in comps]
-    for k, b in enumerate(log["bottoms"]):
+COMPONENTS = [(i, j) for i in (5, 6) for j in range(1, 8)]  # the rows of Φ an attack here can touch
+
+
+def error_symbol_marks(log: dict, theta: int) -> tuple[list[float], list[int]]:
+    """(times in s, component indices into COMPONENTS) of every ⊥ reported for θ: placed by the
+    cycle's own time, so that skipped periods (no row) shift nothing."""
+    ts, rows = [], []
+    for t, b in zip(log["t_s"], log["bottoms"]):
         for item in (b or "").split():
-            i, j, t = (int(x) for x in item.partition("@")[0].split("."))
-            if t == theta and (i, j) in comps:
-                grid[comps.index((i, j))][k] = 1
-    return comps, grid
+            i, j, th = (int(x) for x in item.partition("@")[0].split("."))
+            if th == theta and (i, j) in COMPONENTS:
+                ts.append(t)
+                rows.append(COMPONENTS.index((i, j)))
+    return ts, rows
 
 
-def figures(out: Path, logs: dict) -> list[str]:
-    try:
-        import matplotlib
-    except ImportError:
-        raise UserError("figures need matplotlib: pip install 'khe-stage[plot]'") from None
+# One style per run, distinct in colour *and* line style, so that no series hides another.
+STYLE = {"tracking_dob_pid": dict(color="tab:red", ls="-", label="DOB-PID"),
+         "tracking_pid": dict(color="tab:blue", ls="--", label="PID"),
+         "case1_detect": dict(color="tab:red", ls="-", label="case 1, detection on"),
+         "case1_ignore": dict(color="tab:blue", ls="--", label="case 1, detection ignored"),
+         "case2_detect": dict(color="tab:purple", ls="-.", label="case 2, detection on"),
+         "case2_ignore": dict(color="tab:green", ls=":", label="case 2, detection ignored")}
+TIME_LABEL = "time $t$ (s)"
+
+
+def _label_panels(axes) -> None:
+    """(a), (b), … once per figure, in reading order, before each title."""
+    for n, a in enumerate(axes):
+        a.set_title(f"({chr(ord('a') + n)}) {a.get_title()}")
+
+
+def _shade(a, windows, label=True) -> None:
+    for n, (t0, t1) in enumerate(sorted(set(windows))):
+        a.axvspan(t0, t1, color="tab:orange", alpha=0.15, lw=0, label="attack window" if label and n == 0 else "_")
+
+
+def build_figures(logs: dict, windows: dict) -> dict:
+    """{file name: matplotlib Figure} for the runs present in ``logs``; ``windows`` maps an attack
+    run to its (t0, t1) in seconds."""
+    import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    made = []
+    figs = {}
     d, p = logs.get("tracking_dob_pid"), logs.get("tracking_pid")
     if d and p:
-        fig, ax = plt.subplots(4, 2, figsize=(11, 12))
-        ax = ax.flat
-        ax[0].plot(d["t_s"], d["r_m"], "k--", label="r")
-        ax[0].plot(d["t_s"], d["y_m"], "r", label="DOB-PID")
-        ax[0].plot(p["t_s"], p["y_m"], "b", label="PID")
-        ax[0].set_title("(a) output y (m)")
-        ax[0].legend()
-        ax[1].plot(d["t_s"], d["u_a"], "r", p["t_s"], p["u_a"], "b")
-        ax[1].set_title("(b) input u (A)")
-        ax[2].plot(d["t_s"], d["e_m"], "r", p["t_s"], p["e_m"], "b")
-        ax[2].set_title("(c) tracking error e (m)")
-        ax[3].plot(d["t_s"], d["dhat_a"], "r")
-        ax[3].set_title("(d) estimated disturbance d̂ (A)")
-        ax[4].plot(d["t_s"], [a - b for a, b in zip(d["u_plain_a"], d["u_check_a"])], "r")
-        ax[4].set_title("(e) quantization error u − ǔ, DOB-PID (A)")
-        ax[5].plot(p["t_s"], [a - b for a, b in zip(p["u_plain_a"], p["u_check_a"])], "b")
-        ax[5].set_title("(f) quantization error u − ǔ, PID (A)")
-        ax[6].plot(d["t_s"], d["enc_y1"], "r.", ms=1)
-        ax[6].set_title("(g) ε of Enc(ȳ¹)")
-        ax[7].plot(d["t_s"], d["enc_y2"], "r.", ms=1)
-        ax[7].set_title("(h) ε of Enc(ȳ²)")
-        for a in ax:
-            a.set_xlabel("time (s)")
-            a.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(out / "fig_tracking.png", dpi=110)
-        plt.close(fig)
-        made.append("fig_tracking.png")
-    runs = [("case1_detect", "r", "cases 1 and 2, detection on"), ("case1_ignore", "b", "case 1, detection ignored"),
-            ("case2_detect", "m", None), ("case2_ignore", "g", "case 2, detection ignored")]
-    if any(r in logs for r, _, _ in runs):
-        fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-        for name, colour, label in runs:
-            if name in logs:
-                lg = logs[name]
-                ax[0].plot(lg["t_s"], lg["y_m"], colour, label=label or "_")
-                ax[1].plot(lg["t_s"], lg["u_a"], colour)
-        for a, title in zip(ax, ("(a) output y (m)", "(b) input u (A)")):
-            a.axvspan(5, 10, color="tab:blue", alpha=0.1)
+        fig, axes = plt.subplots(4, 2, figsize=(11, 12))
+        ax = list(axes.flat)
+        ax[0].plot(d["t_s"], d["r_m"], color="k", ls=":", lw=1.2, label="reference $r$")
+        for name, lg in (("tracking_dob_pid", d), ("tracking_pid", p)):
+            st = STYLE[name]
+            ax[0].plot(lg["t_s"], lg["y_m"], color=st["color"], ls=st["ls"], label=f"$y$, {st['label']}")
+            ax[1].plot(lg["t_s"], lg["u_a"], color=st["color"], ls=st["ls"], label=st["label"])
+            ax[2].plot(lg["t_s"], lg["e_m"], color=st["color"], ls=st["ls"], label=st["label"])
+        ax[3].plot(d["t_s"], d["dhat_a"], color="tab:red", label=r"$\hat{d}$, DOB-PID")
+        for a, lg, name in ((ax[4], d, "tracking_dob_pid"), (ax[5], p, "tracking_pid")):
+            st = STYLE[name]
+            a.plot(lg["t_s"], [x - y for x, y in zip(lg["u_plain_a"], lg["u_check_a"])], color=st["color"], ls=st["ls"], label=st["label"])
+        for a, col, th in ((ax[6], "enc_y1", 1), (ax[7], "enc_y2", 2)):
+            a.plot(d["t_s"], d[col], ".", color="tab:red", ms=1, label=rf"$\varepsilon$ of Enc($\bar{{y}}^{th}$), DOB-PID")
+        titles = ["position: $r$ and $y$", "input current $u$", "tracking error $e = r - y$", r"estimated disturbance $\hat{d}$",
+                  r"quantization error $u - \check{u}$, DOB-PID", r"quantization error $u - \check{u}$, PID",
+                  r"$\varepsilon$ of Enc($\bar{y}^1$) (sign)", r"$\varepsilon$ of Enc($\bar{y}^2$) (magnitude)"]
+        ylabels = ["position (m)", "current (A)", "error (m)", "current (A)", "current (A)", "current (A)",
+                   r"$\varepsilon$ (integer mod $p$)", r"$\varepsilon$ (integer mod $p$)"]
+        for a, title, yl in zip(ax, titles, ylabels):
             a.set_title(title)
-            a.set_xlabel("time (s)")
+            a.set_xlabel(TIME_LABEL)
+            a.set_ylabel(yl)
             a.grid(alpha=0.3)
-        ax[0].legend(fontsize=8)
+            a.legend(fontsize=7)
+        _label_panels(ax)
         fig.tight_layout()
-        fig.savefig(out / "fig_attacks.png", dpi=110)
-        plt.close(fig)
-        made.append("fig_attacks.png")
-    if "case1_detect" in logs or "case2_detect" in logs:
-        fig, ax = plt.subplots(2, 2, figsize=(11, 6))
-        for col, name in enumerate(("case1_detect", "case2_detect")):
-            if name not in logs:
-                continue
+        figs["fig_tracking.png"] = fig
+    attack_runs = [n for n in ("case1_detect", "case1_ignore", "case2_detect", "case2_ignore") if n in logs]
+    if attack_runs:
+        fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+        first = logs[attack_runs[0]]
+        ax[0].plot(first["t_s"], first["r_m"], color="k", ls=":", lw=1.2, label="reference $r$")
+        for name in attack_runs:
+            lg, st = logs[name], STYLE[name]
+            ax[0].plot(lg["t_s"], lg["y_m"], color=st["color"], ls=st["ls"], label=f"$y$, {st['label']}")
+            ax[1].plot(lg["t_s"], lg["u_a"], color=st["color"], ls=st["ls"], label=st["label"])
+        for a, title, yl in zip(ax, ("output $y$ and reference $r$", "input current $u$"), ("position (m)", "current (A)")):
+            _shade(a, [windows[n] for n in attack_runs if n in windows])
+            a.set_title(title)
+            a.set_xlabel(TIME_LABEL)
+            a.set_ylabel(yl)
+            a.grid(alpha=0.3)
+            a.legend(fontsize=7)
+        _label_panels(ax)
+        fig.tight_layout()
+        figs["fig_attacks.png"] = fig
+    detect = [n for n in ("case1_detect", "case2_detect") if n in logs]
+    if detect:
+        fig, axes = plt.subplots(2, len(detect), figsize=(5.5 * len(detect), 6), squeeze=False)
+        order = []
+        for col, name in enumerate(detect):
             lg = logs[name]
             for row, theta in enumerate((1, 2)):
-                comps, grid = _error_symbol_map(lg, theta)
-                a = ax[row][col]
-                a.imshow(grid, aspect="auto", interpolation="nearest", cmap="Reds",
-                         extent=[lg["t_s"][0], lg["t_s"][-1], len(comps) - 0.5, -0.5])
-                a.set_yticks(range(len(comps)))
-                a.set_yticklabels([f"Ψ{i}{j}" for i, j in comps], fontsize=6)
-                a.set_title(f"({'cd'[row]}) ⊥ for Enc(Ψ̄^{theta}), {name.split('_')[0]}")
-                a.set_xlabel("time (s)")
+                a = axes[row][col]
+                ts, rows = error_symbol_marks(lg, theta)
+                a.plot(ts, rows, "s", color="tab:red", ms=2.5, ls="none", label="⊥ reported")
+                if name in windows:
+                    _shade(a, [windows[name]])
+                a.set_xlim(lg["t_s"][0], lg["t_s"][-1] + 0.01)
+                a.set_ylim(len(COMPONENTS) - 0.5, -0.5)
+                a.set_yticks(range(len(COMPONENTS)))
+                a.set_yticklabels([rf"$\Psi_{{{i}{j}}}$" for i, j in COMPONENTS], fontsize=6)
+                a.set_title(rf"⊥ for Enc($\bar{{\Psi}}_{{ij}}^{theta}$), case {name[4]}")
+                a.set_xlabel(TIME_LABEL)
+                a.set_ylabel("component $(i, j)$ of $\\Phi$")
+                a.grid(alpha=0.3)
+                a.legend(fontsize=7, loc="upper left")
+                order.append(a)
+        _label_panels(order)
         fig.tight_layout()
-        fig.savefig(out / "fig_error_symbols.png", dpi=110)
+        figs["fig_error_symbols.png"] = fig
+    return figs
+
+
+def figures(out: Path, logs: dict, windows: dict | None = None) -> list[str]:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise UserError("figures need matplotlib: pip install 'khe-stage[plot]'") from None
+    import matplotlib.pyplot as plt
+
+    made = []
+    for name, fig in build_figures(logs, windows or {}).items():
+        fig.savefig(out / name, dpi=110)
         plt.close(fig)
-        made.append("fig_error_symbols.png")
+        made.append(name)
     return made
 
 
@@ -383,7 +429,12 @@ def main(args) -> int:
                 summaries[name] = sm
                 if (folder / "log.csv").exists():
                     logs[name] = _load_log(folder / "log.csv")
-    made = figures(out, logs)
+    windows = {}
+    for name, _cfg, attack in plan:
+        if attack is not None:
+            at = config.load(attack, scenario=True)["attack"]
+            windows[name] = (at["t0_s"], at["t1_s"])
+    made = figures(out, logs, windows)
     report(out, summaries, logs, made, repeats if args.repeat > 1 else None, context(args))
     (out / "experiment.json").write_text(json.dumps(summaries, indent=1) + "\n")
     if args.repeat > 1:
