@@ -455,3 +455,22 @@ def test_an_overrun_latches_like_any_other_fault(tmp_path, keyset):
     assert [f.kind for f in rec.faults] == [FaultKind.OVERRUN] and rec.u_a == 0.0
     later = [r for r in sink.recs if r.k > K]
     assert later and all(r.fault.kind is FaultKind.LATCHED and r.u_a == 0.0 for r in later)
+
+
+@pytest.mark.parametrize("ignoring", [False, True], ids=["detection-on", "detection-ignored"])
+def test_under_latch_a_late_reply_latches_unless_detection_is_ignored(tmp_path, keyset, ignoring):
+    from khe_stage.daemon.plant.record import FaultKind
+    from khe_stage.tools.unchecked import IgnoreDetection
+
+    K = 50
+    loop, sink = prepared(tmp_path, keyset, script=lambda seq, part, p: None if seq == y_seq(K) else p,
+                          daemon={"on_fault": "latch"})
+    if ignoring:
+        loop.detection = IgnoreDetection()  # the experiment's 'detection ignored' runs latch on the bounds stop only
+    run_virtual(loop, None, 1.0)
+    after = [r for r in sink.recs if r.k > K + 1]
+    assert any(f.kind is FaultKind.TIMEOUT for r in sink.recs if r.k == K for f in r.faults)
+    if ignoring:
+        assert after and not any(r.faults for r in after)
+    else:
+        assert after and all(r.fault is not None and r.fault.kind is FaultKind.LATCHED for r in after)

@@ -46,7 +46,8 @@ def _runs(dob_cfg: dict, pid_cfg: dict, config_dir: Path) -> list[tuple[str, dic
 
     def ignoring(cfg):
         # Detection ignored: ⊥ is not acted on; the bounds stay as the simulated emergency stop,
-        # and latch (the paper's stage stayed stopped after its E-stop).
+        # and latch on the bounds stop only (the paper's stage stayed stopped after its E-stop; a late reply
+        # must not stop the run before the attack shows: unchecked.IgnoreDetection.latches_on).
         c = copy.deepcopy(cfg)
         c["experiment"] = {"ignore_detection": True}
         c["daemon"] = dict(c["daemon"], on_fault="latch")

@@ -81,6 +81,13 @@ class IgnoreDetection:
 
     ignores = True
 
+    def latches_on(self, fault) -> bool:
+        """Only the bounds stop latches (the paper's stage stayed stopped after its E-stop); a
+        late reply must not end the experiment before the attack shows its effect."""
+        from khe_stage.daemon.plant.record import FaultKind
+
+        return fault.kind is FaultKind.BOUNDS
+
     def row_sum(self, crypto, ex, i: int):
         if i not in ex.rows:
             return None

@@ -79,6 +79,10 @@ class Detection:
         """Row i's exact Dec+ accumulator in this exchange, or None where it failed."""
         return ex.acc.get(i)
 
+    def latches_on(self, fault: Fault) -> bool:
+        """Under ``on_fault: latch``, which faults latch: every one."""
+        return True
+
 
 class Exchange:
     """What one EVAL exchange brought back: per-row exact sums, ⊥s, timings, and its fault."""
@@ -433,7 +437,8 @@ class PlantLoop:
 
     def _latch_on(self, f: Fault | None) -> None:
         """Policy 'latch': the first fault (of any kind, an overrun too) holds 0 A until re-armed."""
-        if f is not None and self.latch_policy and not self.latched and f.kind is not FaultKind.LATCHED:
+        if (f is not None and self.latch_policy and not self.latched and f.kind is not FaultKind.LATCHED
+                and self.detection.latches_on(f)):
             self.latched = True
             log.warning("latched at 0 A after %s; SIGUSR1 re-arms", f)
 
