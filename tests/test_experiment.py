@@ -48,6 +48,11 @@ def test_experiment_writes_logs_figures_and_report(tmp_path):
     for fig in ("fig_attacks.png", "fig_error_symbols.png"):
         assert (out / fig).read_bytes()[:4] == b"\x89PNG" and f"![{fig}]({fig})" in report
     assert (out / "case1_detect" / "log.csv").exists() and (out / "case1_ignore" / "summary.json").exists()
+    # the figures of these short runs have the structure a paper needs
+    from khe_stage.tools import experiment as ex
+
+    logs = {name: ex._load_log(out / name / "log.csv") for name in ("case1_detect", "case1_ignore")}
+    check_structure(ex.build_figures(logs, {name: (5.0, 10.0) for name in logs}))
 
 
 def test_the_cli_refuses_what_cannot_give_results(tmp_path):
@@ -82,14 +87,9 @@ def _synthetic_log(n=600, skip=(520, 521, 522), bottoms_at=(500, 530), theta=2, 
     return col
 
 
-def test_figures_are_fit_for_a_paper():
-    from khe_stage.tools import experiment as ex
-
-    logs = {name: _synthetic_log() for name in ("tracking_dob_pid", "tracking_pid", "case1_detect", "case1_ignore",
-                                                 "case2_detect", "case2_ignore")}
-    logs["case2_detect"] = _synthetic_log(comp="5.5")
-    figs = ex.build_figures(logs, {n: (5.0, 10.0) for n in logs if n.startswith("case")})
-    assert set(figs) == {"fig_tracking.png", "fig_attacks.png", "fig_error_symbols.png"}
+def check_structure(figs):
+    """Every panel labelled once, units on every axis, a legend for every series, no two series
+    drawn alike; attack figures shade their window."""
     for name, fig in figs.items():
         axes = fig.axes
         labels = [a.get_title().split(" ")[0] for a in axes]
@@ -101,12 +101,25 @@ def test_figures_are_fit_for_a_paper():
             lines = [ln for ln in a.get_lines() if not ln.get_label().startswith("_")]
             styles = [(ln.get_color(), ln.get_linestyle()) for ln in lines if ln.get_linestyle() not in ("None", "")]
             assert len(styles) == len(set(styles)), (name, a.get_title())  # no series drawn like another
-        plt_text = [a.get_title() for a in axes]
         if name != "fig_tracking.png":
             for a in axes:  # the attack window is shaded and in the legend
                 assert a.patches and "attack window" in [t.get_text() for t in a.get_legend().get_texts()]
         if name == "fig_error_symbols.png":
-            assert any("$\\bar{\\Psi}" in t for t in plt_text)  # mathtext, not a literal Ψ^1
+            assert all("$\\bar{\\Psi}" in a.get_title() for a in axes)  # mathtext, not a literal Ψ^1
+
+
+def test_figures_are_fit_for_a_paper():
+    from khe_stage.tools import experiment as ex
+
+    logs = {name: _synthetic_log() for name in ("tracking_dob_pid", "tracking_pid", "case1_detect", "case1_ignore",
+                                                 "case2_detect", "case2_ignore")}
+    logs["case2_detect"] = _synthetic_log(comp="5.5")
+    figs = ex.build_figures(logs, {n: (5.0, 10.0) for n in logs if n.startswith("case")})
+    assert set(figs) == {"fig_tracking.png", "fig_attacks.png", "fig_error_symbols.png"}
+    check_structure(figs)
+    for name, fig in figs.items():
+        axes = fig.axes
+        if name == "fig_error_symbols.png":
             marks = [ln for a in axes for ln in a.get_lines() if ln.get_label() == "⊥ reported"]
             xs = sorted(x for ln in marks for x in ln.get_xdata())
             # by time: the ⊥ of cycle 530 is at 5.30 s although three periods before it were skipped
@@ -129,3 +142,28 @@ def test_repeats_get_their_own_folders_and_a_repeatability_table(tmp_path):
     valid = sum(sm["verdict"] == "ok" for sm in reps["case1_detect"])
     assert f"| case1_detect | {valid} of 2 |" in report
     assert "| revision |" in report and "| command | `khe-stage experiment --config" in report and "| KHE kernel |" in report
+
+
+def test_a_crashing_run_is_reported_and_the_others_still_run(tmp_path):
+    cfg = shipped_copies(tmp_path)
+    doc = yaml.safe_load(cfg.read_text())
+    doc["driver"]["name"] = "nosuch"  # every run of this config fails at start-up
+    cfg.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "out"
+    r = experiment("--config", cfg, "--out", out, "--only", "case1_detect,case1_ignore", "--duration", "5.5")
+    assert r.returncode == 3 and "[2/2] case1_ignore" in r.stderr  # the second run was tried after the first crashed
+    summaries = json.loads((out / "experiment.json").read_text())
+    assert all(sm["crashed"] and "unknown driver 'nosuch'" in sm["error"] for sm in summaries.values())
+    report = (out / "report.md").read_text()
+    assert "| case1_detect | crashed: DriverError: unknown driver 'nosuch'" in report
+    assert "invalid runs: case1_detect, case1_ignore" in r.stderr
+
+
+def test_without_matplotlib_it_says_what_to_install_before_running(tmp_path):
+    cfg = shipped_copies(tmp_path)
+    code = ("import sys; sys.modules['matplotlib'] = None\n"
+            "from khe_stage.tools.cli import main\n"
+            f"sys.exit(main(['experiment', '--config', {str(cfg)!r}, '--out', {str(tmp_path / 'o')!r}]))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "pip install 'khe-stage[plot]'" in r.stderr
+    assert not (tmp_path / "o").exists()
