@@ -366,6 +366,20 @@ static PyObject *Group_new(PyTypeObject *type, PyObject *args, PyObject *kw) {
     return (PyObject *)g;
 }
 
+/* v[0 … n−1] initialised, and set from objs (named by names[i], or all by `what`): 1, or 0 with a
+ * ValueError set.  The caller frees v with mpz_clear_n whatever the result. */
+static int mpz_args(Group *g, mpz_t *v, PyObject *const *objs, int n, unsigned char *buf,
+                    const char *const *names, const char *what) {
+    for (int i = 0; i < n; i++) mpz_init(v[i]);
+    for (int i = 0; i < n; i++)
+        if (!get_mpz_arg(g, v[i], objs[i], buf, names ? names[i] : what)) return 0;
+    return 1;
+}
+
+static void mpz_clear_n(mpz_t *v, int n) {
+    for (int i = 0; i < n; i++) mpz_clear(v[i]);
+}
+
 static void Group_dealloc(Group *g) {
     for (int i = 0; i < NBASES; i++) fixed_base_free(&g->fb[i]);
     if (g->have_numbers) mpz_clears(g->p, g->q, NULL);
@@ -503,10 +517,9 @@ static PyObject *Group_enc(Group *g, PyObject *const *args, Py_ssize_t nargs) {
     Scratch s;
     if (!scratch_init(&s, g)) return NULL;
     mpz_t v[7];
-    for (int i = 0; i < 7; i++) mpz_init(v[i]);
     PyObject *out = NULL;
-    static const char *what[7] = {"m", "r0", "r1", "rs", "rs_hat", "rt0", "omega"};
-    for (int i = 0; i < 7; i++) if (!get_mpz_arg(g, v[i], args[i], s.buf, what[i])) goto done;
+    static const char *const names[7] = {"m", "r0", "r1", "rs", "rs_hat", "rt0", "omega"};
+    if (!mpz_args(g, v, args, 7, s.buf, names, NULL)) goto done;
     mpz_mul(s.a, v[0], v[3]); mpz_mod(s.a, s.a, g->p);                 /* ε = m s^ω */
     gamma_hash(g, &s, s.b, v[1], v[2], s.a, v[4]);                        /* δ */
     mpz_mul(s.c, v[6], s.b); mpz_mod(s.c, s.c, g->q);                  /* ωδ mod q */
@@ -517,7 +530,7 @@ static PyObject *Group_enc(Group *g, PyObject *const *args, Py_ssize_t nargs) {
     PyObject *eps = py_from_mpz(s.a, s.buf, g->width);
     if (eps) { out = Py_BuildValue("(Ny#)", eps, (const char *)eta, (Py_ssize_t)32); }
 done:
-    for (int i = 0; i < 7; i++) mpz_clear(v[i]);
+    mpz_clear_n(v, 7);
     scratch_free(&s);
     return out;
 }
@@ -531,11 +544,10 @@ static PyObject *Group_verify(Group *g, PyObject *args) {
     if (!scratch_init(&s, g)) return NULL;
     Batch b = {0};
     mpz_t kt[4];
-    for (int i = 0; i < 4; i++) mpz_init(kt[i]);
     PyObject *out = NULL;
     mpz_t *t = NULL;
     char *good = NULL;
-    for (int i = 0; i < 4; i++) if (!get_mpz_arg(g, kt[i], ko[i], s.buf, "k̃")) goto done;
+    if (!mpz_args(g, kt, ko, 4, s.buf, NULL, "k̃")) goto done;
     if (!batch_parse(g, &b, cts, s.buf)) goto done;
     t = PyMem_Malloc(sizeof(mpz_t) * 2 * (b.n ? b.n : 1));
     good = PyMem_Calloc(b.n ? b.n : 1, 1);
@@ -573,7 +585,7 @@ done:
     if (t) { for (Py_ssize_t i = 0; i < 2 * b.n; i++) mpz_clear(t[i]); PyMem_Free(t); }
     PyMem_Free(good);
     batch_free(&b);
-    for (int i = 0; i < 4; i++) mpz_clear(kt[i]);
+    mpz_clear_n(kt, 4);
     scratch_free(&s);
     return out;
 }
@@ -585,9 +597,8 @@ static PyObject *Group_eval(Group *g, PyObject *const *args, Py_ssize_t nargs) {
     Scratch s;
     if (!scratch_init(&s, g)) return NULL;
     mpz_t v[12];
-    for (int i = 0; i < 12; i++) mpz_init(v[i]);
     PyObject *out = NULL;
-    for (int i = 0; i < 12; i++) if (!get_mpz_arg(g, v[i], args[i], s.buf, "an Eval operand")) goto done;
+    if (!mpz_args(g, v, args, 12, s.buf, NULL, "an Eval operand")) goto done;
     for (int k = 0; k < 4; k++) { mpz_mul(v[k], v[k], v[6 + k]); mpz_mod(v[k], v[k], g->p); }  /* x0, x1, ε, π̂ */
     gamma_hash(g, &s, s.a, v[0], v[1], v[2], v[3]);
     mpz_mul(s.b, v[5], v[11]); mpz_mod(s.b, s.b, g->p);   /* T1 */
@@ -607,7 +618,7 @@ static PyObject *Group_eval(Group *g, PyObject *const *args, Py_ssize_t nargs) {
     if (!e) { Py_CLEAR(out); goto done; }
     PyTuple_SET_ITEM(out, 4, e);
 done:
-    for (int i = 0; i < 12; i++) mpz_clear(v[i]);
+    mpz_clear_n(v, 12);
     scratch_free(&s);
     return out;
 }
@@ -628,11 +639,10 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
     if (!scratch_init(&s, g)) return NULL;
     Batch b = {0};
     mpz_t k[5];
-    for (int i = 0; i < 5; i++) mpz_init(k[i]);
     PyObject *out = NULL;
     mpz_t *m = NULL;
     char *state = NULL; /* 0 ⊥, 1 plaintext, 2 general path */
-    for (int i = 0; i < 5; i++) if (!get_mpz_arg(g, k[i], ko[i], s.buf, "a Dec exponent")) goto done;
+    if (!mpz_args(g, k, ko, 5, s.buf, NULL, "a Dec exponent")) goto done;
     if (!batch_parse(g, &b, cts, s.buf)) goto done;
     m = PyMem_Malloc(sizeof(mpz_t) * (b.n ? b.n : 1));
     state = PyMem_Calloc(b.n ? b.n : 1, 1);
@@ -670,7 +680,7 @@ done:
     if (m) { for (Py_ssize_t i = 0; i < b.n; i++) mpz_clear(m[i]); PyMem_Free(m); }
     PyMem_Free(state);
     batch_free(&b);
-    for (int i = 0; i < 5; i++) mpz_clear(k[i]);
+    mpz_clear_n(k, 5);
     scratch_free(&s);
     return out;
 }
