@@ -1,5 +1,6 @@
 """The run summary's counts and quantiles, from known typed records (plant.stats)."""
 import math
+import threading
 
 import pytest
 
@@ -150,3 +151,50 @@ def test_a_start_rotates_the_earlier_log_and_size_rotation_keeps_n_files(tmp_pat
         assert lines[0].startswith("k,t_s,") and p.stat().st_size < 10_000 + 500
     last_k = [int(line.split(",")[0]) for line in path.read_text().splitlines()[1:]]
     assert last_k[-1] == 199  # the newest rows are in the current file
+
+
+def test_close_waits_for_a_rotation_in_progress(tmp_path, monkeypatch):
+    """Found by CI: the writer closes its file for a moment while it rotates; close() used to take
+    that for "already closed" and return while the rotation was half done (log.csv.1 missing)."""
+    from khe_stage.daemon.ops import cyclelog
+
+    in_rotation, release = threading.Event(), threading.Event()
+    real_rotate = cyclelog.rotate
+
+    def slow_rotate(path, keep_files):
+        in_rotation.set()
+        release.wait(5)
+        real_rotate(path, keep_files)
+
+    log = cyclelog.CycleLog(tmp_path / "log.csv", rotate_bytes=1, keep_files=2)
+    monkeypatch.setattr(cyclelog, "rotate", slow_rotate)
+    log.append(_rec(0))  # passes 1 byte: the writer rotates
+    assert in_rotation.wait(5)
+    closer = threading.Thread(target=log.close)
+    closer.start()
+    closer.join(0.3)
+    returned_during_rotation = not closer.is_alive()
+    release.set()
+    closer.join(10)
+    assert not returned_during_rotation
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv", "log.csv.1"]
+    assert (tmp_path / "log.csv.1").read_text().splitlines()[1].startswith("0,")
+
+
+def test_a_write_error_is_said_once_and_later_rows_are_counted_as_dropped(tmp_path, caplog):
+    from khe_stage.daemon.ops import cyclelog
+
+    log = cyclelog.CycleLog(tmp_path / "log.csv")
+
+    class FullDisk:
+        def writerow(self, row):
+            raise OSError(28, "No space left on device")
+
+    log._csv = FullDisk()
+    for k in range(6):
+        log.append(_rec(k))
+    with caplog.at_level("ERROR", logger="khe_stage.daemon"):
+        log.close()
+    assert log.dropped == 6 and not log._thread.is_alive()
+    assert sum(r.message.count("No space left") for r in caplog.records) == 1
+    assert (tmp_path / "log.csv").read_text().splitlines()[0].startswith("k,t_s,")  # the header stays

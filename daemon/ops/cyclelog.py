@@ -5,8 +5,8 @@ thread formats and writes, flushing at least every `FLUSH_EVERY_S`, so file I/O 
 the loop's thread, and nothing is kept in memory once written.  The queue holds at most
 `MAX_QUEUED` records (a stalled disk must not grow the daemon's memory): beyond that a record is
 dropped, counted in ``dropped`` (the summary's ``log_rows_dropped``) and said in the log, at
-most once per `DROP_LOG_EVERY_S`.  `close()` drains the queue and
-flushes, and is called from a ``finally`` so a run that fails still leaves its log on disk.
+most once per `DROP_LOG_EVERY_S`.  Only the writer thread touches the file.  `close()` has it
+drain the queue, flush and close, and waits; it is called from a ``finally`` so a run that fails still leaves its log on disk.
 
 **Rotation.** A start never erases an earlier log: if the file exists, it is rotated first
 (``log.csv`` → ``log.csv.1`` → ``log.csv.2`` …, as logrotate numbers them), and so is the
@@ -64,6 +64,7 @@ class CycleLog:
             else:
                 self.path.unlink()
         self._open()
+        self._closed = False
         self._q: queue.Queue = queue.Queue(MAX_QUEUED)
         self.dropped = 0
         self._dropped_logged, self._drop_logged_at = 0, -DROP_LOG_EVERY_S
@@ -94,28 +95,46 @@ class CycleLog:
                 self._dropped_logged, self._drop_logged_at = self.dropped, now
 
     def _writer(self) -> None:
+        failed = False  # after a write error (disk full, volume gone) rows are counted as dropped
         while True:
             try:
                 rec = self._q.get(timeout=FLUSH_EVERY_S)
             except queue.Empty:
-                self._fh.flush()
-                continue
+                rec = "flush"
             if rec is None:
                 break
-            self._csv.writerow(rec.csv_row())
-            self._rotate_if_full()
-        self._fh.flush()
+            if failed:
+                self.dropped += rec != "flush"
+                continue
+            try:
+                if rec == "flush":
+                    self._fh.flush()
+                else:
+                    self._csv.writerow(rec.csv_row())
+                    self._rotate_if_full()
+            except (OSError, ValueError) as e:  # ValueError: the file was closed by a failed rotation
+                failed = True
+                self.dropped += rec != "flush"
+                log.error("cycle log %s: %s; later rows are dropped (counted in log_rows_dropped)", self.path, e)
+        try:
+            self._fh.close()  # flushes
+        except OSError as e:
+            log.error("cycle log %s: closing: %s", self.path, e)
 
     def close(self) -> None:
-        if self._fh.closed:
+        """Write what is queued, then close.  Only the writer thread touches the file (it closes it
+        for a moment while it rotates), so this asks it to finish and waits."""
+        if self._closed:
             return
+        self._closed = True
         try:
             self._q.put(None, timeout=10)  # waits while the queue is full: the writer is draining it
         except queue.Full:
             log.error("cycle log %s: the writer did not drain its queue in 10 s", self.path)
         self._thread.join(timeout=10)
-        self._fh.flush()
-        self._fh.close()
+        if self._thread.is_alive():
+            log.error("cycle log %s: the writer has not finished after 10 s; it closes the file when it does",
+                      self.path)
 
 
 def write_summary(path, summary: dict) -> None:
