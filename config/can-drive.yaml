@@ -1,5 +1,5 @@
-# A CANopen CiA 402 servo drive on can0, cyclic synchronous torque mode.  For a dry run without a
-# drive, set interface: virtual and simulate_drive: true.
+# A CANopen CiA 402 servo drive on can0, cyclic synchronous torque mode (README: "The CAN back end").
+# For a dry run without a drive: interface: virtual, channel: any name, simulate_drive: true.
 controller:
   kind: dob_pid
   Ts: 0.01
@@ -27,10 +27,17 @@ driver:
   name: can
   can:
     interface: socketcan
-    channel: can0
+    channel: can0                    # ip link set can0 up type can bitrate 1000000
     node_id: 1
+    eds: cia402-drive.eds            # the drive's EDS/DCF (relative to this file): use the vendor's
+    rpdo_applies: on_receipt         # RPDO1 transmission type 255; at_sync for drives that need type 1
     rated_current_amperes: 1.2       # HK-KT13W rated current: 1000 ‰ of target torque
     max_current_amperes: 3.6
     counts_per_rev: 67108864
     lead_m: 0.010
-    reply_timeout_s: 0.002
+    reply_timeout_s: 0.002           # SYNC → TPDO1
+    master_node_id: 127              # our heartbeat goes out as 0x77F ...
+    master_heartbeat_ms: 20          # ... every 20 ms
+    drive_consumer_timeout_ms: 100   # 0x1016:01: the drive acts when ours is missing 100 ms
+    abort_connection_option: 2       # 0x6007: then it disables voltage (torque off, no fault to reset)
+    drive_heartbeat_ms: 50           # 0x1017: three missed are a fault here

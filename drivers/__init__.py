@@ -10,6 +10,7 @@ needs a `from_config(driver_section)` constructor.
 from __future__ import annotations
 
 import importlib
+import inspect
 
 from .base import Driver, DriverError, DriverFault
 
@@ -41,8 +42,14 @@ def driver_class(name: str):
 
 
 def create(cfg_driver: dict, **kwargs) -> Driver:
-    """The driver named by ``cfg_driver['name']``, built from its section of the config."""
-    return driver_class(cfg_driver["name"]).from_config(cfg_driver, **kwargs)
+    """The driver named by ``cfg_driver['name']``, built from its section of the config.
+    ``kwargs`` (``period_s``, ``clock``) reach ``from_config`` as far as it takes them, so a lab
+    driver written as ``from_config(cls, cfg_driver)`` keeps working."""
+    make = driver_class(cfg_driver["name"]).from_config
+    params = inspect.signature(make).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        kwargs = {k: v for k, v in kwargs.items() if k in params}
+    return make(cfg_driver, **kwargs)
 
 
 __all__ = ["Driver", "DriverError", "DriverFault", "create", "driver_class", "names", "register"]

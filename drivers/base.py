@@ -5,6 +5,8 @@
     write_current_a(i)          current command, amperes (the amplifier's input)
     enable() / disable()        amplifier on / off (off means 0 A)
     faults() -> list[DriverFault]  faults the back end knows of (empty when healthy)
+    reset_faults()              ask the device to leave its fault state (a drive's fault reset)
+    zero_output()               0 A from a fresh process, without the full set-up (ExecStopPost)
     max_current_a               the command's limit, amperes (the loop saturates ǔ to it)
     close()                     0 A, then release; safe to call twice
 
@@ -70,6 +72,17 @@ class Driver(ABC):
 
     def faults(self) -> list[DriverFault]:
         return []
+
+    def reset_faults(self) -> None:
+        """Ask the device to leave a fault state (a drive's fault reset).  The loop calls it on
+        re-arm under ``on_fault: latch`` and by itself under ``resume``; devices without one
+        need not override."""
+
+    def zero_output(self) -> None:
+        """0 A from a fresh process, as systemd's ExecStopPost runs it after a crash: by
+        default, open (which writes 0 A) and close.  Back ends with a cheaper path override."""
+        self.open()
+        self.close()
 
     # ---- the fixed behaviour ------------------------------------------------------------------
     def open(self) -> "Driver":

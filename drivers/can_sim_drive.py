@@ -1,99 +1,415 @@
-"""A simulated CiA 402 drive node running the stage model, for python-can's virtual bus.
+"""A simulated CiA 402 servo drive: a canopen `LocalNode` with the stage model behind it.
 
-It answers what `can_drive.CanDriver` asks: NMT, expedited SDO writes (it keeps the values),
-RPDO1 (controlword and target torque) and SYNC (it advances the stage by the time elapsed and
-sends TPDO1 with the statusword and the position in counts, as a wrapping int32).  The current
-reaches the stage only in "operation enabled"; any other state means no torque.
+Written from the standards (CiA 301 for NMT, SDO, PDO, SYNC, EMCY and heartbeat; CiA 402 for the
+drive's state machine), not from the driver: it shares no code with `can_drive`, so a driver that
+gets the standard wrong fails against it.  Its object dictionary comes from an EDS file
+(``config/cia402-drive.eds``); canopen's `LocalNode` answers SDO and NMT from it.  What canopen's
+local node does not provide is here:
+
+* **PDOs by their configured mapping** (0x1400/0x1600, 0x1800/0x1A00).  A mapping can only be
+  changed while its PDO is disabled (COB-ID bit 31) and its count (sub 0) is 0; an entry naming a
+  missing object is refused (abort 0x06020000), one naming an object the EDS marks not mappable is
+  refused with 0x06040041, more than 64 bits with 0x06040042.  RPDO transmission type 0–240:
+  applied at the next SYNC; 254/255: applied on receipt.  TPDO type n (1–240): sent on every n-th
+  SYNC, with the values sampled at that SYNC.  PDOs are processed only in NMT *operational*.
+* **The CiA 402 state machine** (transitions 0–16 of the standard; commands decoded from
+  controlword bits 7, 3, 2, 1, 0; fault reset on a rising edge of bit 7, only once the fault's
+  cause is gone).  Torque reaches the stage only in *operation enabled* and NMT *operational*:
+  current = target torque (‰ of rated, limited by 0x6072) × rated current.
+* **Heartbeat.** Produced per 0x1017 (canopen's `NmtSlave`).  Consumed per 0x1016:01 (node id in
+  bits 16–23, time in ms in bits 0–15): monitoring starts at the first heartbeat from that node;
+  a lapse sends EMCY 0x8130 and takes the action of 0x6007 (abort connection option: 0 none,
+  1 fault, 2 disable voltage, 3 quick stop); heartbeats again clear the EMCY (code 0x0000).
+  Leaving NMT operational while *operation enabled* takes the same 0x6007 action.
+* **EMCY.** `inject_fault(code)` takes the drive through *fault reaction active* to *fault*
+  (EMCY with the code and error register bit 0, 0x603F = code); `inject_warning(code)` sends an
+  EMCY with error register 0 and sets statusword bit 7, without a state change.  A fault reset
+  that succeeds sends EMCY 0x0000.
+
+Quick stop (transition 11) with option code 0x605A 1–4 ends in *switch on disabled* at once (the
+torque is off; a real drive would ramp first), 5–8 stays in *quick stop active*.
 """
 from __future__ import annotations
 
 import math
-import struct
 import threading
 import time
+from enum import Enum
 
 import can
+import canopen
 
 from .stage_model import StageModel, StageParams
 
 
-class SimulatedDrive:
-    def __init__(self, section: dict, params: StageParams | None = None, clock=time.monotonic):
-        self.s = section
-        self.node = section["node_id"]
-        self.stage = StageModel(params or StageParams())
-        self.clock = clock
-        self.state = "switch on disabled"
-        self.nmt = "pre-operational"
-        self.objects: dict = {}
-        self.target_permille = 0
-        self._stop = threading.Event()
-        self.bus = can.Bus(interface=section["interface"], channel=section["channel"])
+class State(Enum):
+    """CiA 402 drive states, with the statusword bits (6, 5, 3, 2, 1, 0) each one shows."""
 
+    NOT_READY_TO_SWITCH_ON = 0x00
+    SWITCH_ON_DISABLED = 0x40
+    READY_TO_SWITCH_ON = 0x21
+    SWITCHED_ON = 0x23
+    OPERATION_ENABLED = 0x27
+    QUICK_STOP_ACTIVE = 0x07
+    FAULT_REACTION_ACTIVE = 0x0F
+    FAULT = 0x08
+
+
+S = State
+VOLTAGE_ENABLED, WARNING, REMOTE = 0x0010, 0x0080, 0x0200
+EMCY_HEARTBEAT = 0x8130  # CiA 301: life guard error or heartbeat error
+ERR_GENERIC, ERR_COMMUNICATION = 0x01, 0x10  # error register (0x1001) bits
+
+
+def command_of(cw: int) -> str | None:
+    """The CiA 402 device-control command of a controlword (bit 7 handled by the caller)."""
+    if cw & 0x82 == 0x00:
+        return "disable voltage"
+    if cw & 0x86 == 0x02:
+        return "quick stop"
+    if cw & 0x87 == 0x06:
+        return "shutdown"
+    if cw & 0x8F == 0x07:
+        return "switch on"  # also "disable operation" from operation enabled
+    if cw & 0x8F == 0x0F:
+        return "enable operation"  # also "switch on + enable operation" from ready to switch on
+    return None
+
+
+# (state, command) → next state: CiA 402 transitions 2–12 and 16 (the quick stop option decides
+# 12 and 16, handled in `_step`); any other pair leaves the state as it is.
+TRANSITIONS = {
+    (S.SWITCH_ON_DISABLED, "shutdown"): S.READY_TO_SWITCH_ON,  # 2
+    (S.READY_TO_SWITCH_ON, "switch on"): S.SWITCHED_ON,  # 3
+    (S.READY_TO_SWITCH_ON, "enable operation"): S.OPERATION_ENABLED,  # 3 + 4
+    (S.SWITCHED_ON, "enable operation"): S.OPERATION_ENABLED,  # 4
+    (S.OPERATION_ENABLED, "switch on"): S.SWITCHED_ON,  # 5 (disable operation)
+    (S.SWITCHED_ON, "shutdown"): S.READY_TO_SWITCH_ON,  # 6
+    (S.READY_TO_SWITCH_ON, "disable voltage"): S.SWITCH_ON_DISABLED,  # 7
+    (S.READY_TO_SWITCH_ON, "quick stop"): S.SWITCH_ON_DISABLED,  # 7
+    (S.OPERATION_ENABLED, "shutdown"): S.READY_TO_SWITCH_ON,  # 8
+    (S.OPERATION_ENABLED, "disable voltage"): S.SWITCH_ON_DISABLED,  # 9
+    (S.SWITCHED_ON, "disable voltage"): S.SWITCH_ON_DISABLED,  # 10
+    (S.SWITCHED_ON, "quick stop"): S.SWITCH_ON_DISABLED,  # 10
+    (S.OPERATION_ENABLED, "quick stop"): S.QUICK_STOP_ACTIVE,  # 11
+    (S.QUICK_STOP_ACTIVE, "disable voltage"): S.SWITCH_ON_DISABLED,  # 12
+}
+
+
+class SimulatedDrive:
+    """A CiA 402 drive node on a python-can bus (``interface``/``channel``), answering as
+    ``node_id`` from the object dictionary in ``eds``, driving a `StageModel`."""
+
+    def __init__(self, eds, node_id: int = 1, interface: str = "virtual", channel: str = "sim",
+                 params: StageParams | None = None, rated_current_a: float = 1.2, clock=time.monotonic):
+        self.stage = StageModel(params or StageParams())
+        self.rated_current_a = rated_current_a
+        self.clock = clock
+        self.lock = threading.RLock()
+        self.state = S.NOT_READY_TO_SWITCH_ON
+        self.fault_cause: int | None = None  # the code of a fault whose cause is still present
+        self.warning: int | None = None
+        self.received_controlwords: list[int] = []  # every controlword taken, in order (tests read it)
+        self._last_cw = 0
+        self._pending_rpdo: bytes | None = None  # a synchronous RPDO waiting for the next SYNC
+        self._sync_count = 0
+        self._master_hb_last: float | None = None
+        self._master_hb_lost = False
+        self._subscribed: dict[str, int] = {}
+        self.network = canopen.Network(can.Bus(interface=interface, channel=channel))
+        self.node = canopen.LocalNode(node_id, eds)
+        self.od = self.node.object_dictionary
+        self.network.add_node(self.node)
+        self.node.add_write_callback(self._on_sdo_write)
+        self._stop = threading.Event()
+
+    # ---- life cycle ---------------------------------------------------------------------------
     def start(self) -> "SimulatedDrive":
-        self._thread = threading.Thread(target=self._run, daemon=True, name="sim-cia402")
-        self._thread.start()
+        self.network.connect()  # the notifier thread: NMT, SDO and our subscriptions
+        self.network.NOTIFIER_CYCLE = 0.05
+        self._resubscribe()
+        self.state = S.SWITCH_ON_DISABLED  # transitions 0 and 1: self-test done, no fault
+        self._publish()
+        self.network.send_message(0x700 + self.node.id, b"\x00")  # boot-up (CiA 301)
+        self.node.nmt.send_command(0x80)  # pre-operational; starts the heartbeat of 0x1017
+        self._ticker = threading.Thread(target=self._tick, daemon=True, name="sim-cia402-tick")
+        self._ticker.start()
         return self
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(2)
-        self.bus.shutdown()
+        self._ticker.join(2)
+        self.node.nmt.stop_heartbeat()
+        self.network.disconnect()
 
-    @property
-    def statusword(self) -> int:
-        return {"switch on disabled": 0x0040, "ready to switch on": 0x0021, "switched on": 0x0023,
-                "operation enabled": 0x0027, "fault": 0x0008}[self.state]
+    # ---- object dictionary access -------------------------------------------------------------
+    def value(self, index: int, sub: int = 0):
+        obj = self.od[index] if sub == 0 and isinstance(self.od[index], canopen.objectdictionary.ODVariable) else self.od[index][sub]
+        return obj.decode_raw(self.node.get_data(index, sub))
 
+    def _store(self, index: int, sub: int, value) -> None:
+        obj = self.od[index] if isinstance(self.od[index], canopen.objectdictionary.ODVariable) else self.od[index][sub]
+        self.node.data_store.setdefault(index, {})[sub] = obj.encode_raw(value)
+
+    def _mapping(self, map_index: int) -> list[tuple[int, int, int]]:
+        return [((e >> 16) & 0xFFFF, (e >> 8) & 0xFF, e & 0xFF)
+                for e in (self.value(map_index, s) for s in range(1, self.value(map_index, 0) + 1))]
+
+    def _on_sdo_write(self, index, subindex, od, data, **_):
+        """SDO writes that the standard constrains or that change what the node does."""
+        with self.lock:
+            value = od.decode_raw(data)
+            if index in (0x1600, 0x1A00):
+                comm = 0x1400 if index == 0x1600 else 0x1800
+                if not self.value(comm, 1) & 0x80000000:
+                    raise canopen.SdoAbortedError(0x08000022)  # PDO valid: mapping may not change
+                if subindex == 0:
+                    if value > 8:
+                        raise canopen.SdoAbortedError(0x06090031)  # value too high
+                    bits = sum(self.value(index, s) & 0xFF for s in range(1, value + 1))
+                    if bits > 64:
+                        raise canopen.SdoAbortedError(0x06040042)
+                else:
+                    if self.value(index, 0) != 0:
+                        raise canopen.SdoAbortedError(0x08000022)  # count must be 0 while entries change
+                    self._check_mappable(value, tx=index == 0x1A00)
+            elif index in (0x1400, 0x1800) and subindex == 1:
+                old = self.value(index, 1)
+                if not old & 0x80000000 and not value & 0x80000000 and (old & 0x7FF) != (value & 0x7FF):
+                    raise canopen.SdoAbortedError(0x06090030)  # a valid PDO's COB-ID may not change
+            elif index == 0x6040:
+                self._controlword(value)
+            elif index == 0x6060:
+                self._store(0x6061, 0, value)  # the display follows the mode at once
+            if index in (0x1005, 0x1400, 0x1800, 0x1016):
+                self.node.data_store.setdefault(index, {})[subindex] = bytes(data)  # (set_data stores it again)
+                self._resubscribe()
+
+    def _check_mappable(self, entry: int, tx: bool) -> None:
+        if entry == 0:
+            return
+        index, sub, bits = (entry >> 16) & 0xFFFF, (entry >> 8) & 0xFF, entry & 0xFF
+        if index not in self.od:
+            raise canopen.SdoAbortedError(0x06020000)
+        obj = self.od[index]
+        if not isinstance(obj, canopen.objectdictionary.ODVariable):
+            if sub not in obj:
+                raise canopen.SdoAbortedError(0x06090011)
+            obj = obj[sub]
+        if not obj.pdo_mappable or len(obj) != bits or (not tx and not obj.writable) or (tx and not obj.readable):
+            raise canopen.SdoAbortedError(0x06040041)
+
+    def _resubscribe(self) -> None:
+        with self.lock:
+            wanted = {"sync": self.value(0x1005, 0) & 0x7FF, "rpdo1": None, "hb": None}
+            rpdo_cob = self.value(0x1400, 1)
+            if not rpdo_cob & 0x80000000:
+                wanted["rpdo1"] = rpdo_cob & 0x7FF
+            consumer = self.value(0x1016, 1)
+            if (consumer >> 16) & 0x7F and consumer & 0xFFFF:
+                wanted["hb"] = 0x700 + ((consumer >> 16) & 0x7F)
+            handlers = {"sync": self._on_sync, "rpdo1": self._on_rpdo, "hb": self._on_master_heartbeat}
+            for name, cob in wanted.items():
+                if self._subscribed.get(name) != cob:
+                    if self._subscribed.get(name) is not None:
+                        self.network.unsubscribe(self._subscribed[name], handlers[name])
+                    if cob is not None:
+                        self.network.subscribe(cob, handlers[name])
+                    self._subscribed[name] = cob
+                    if name == "hb":
+                        self._master_hb_last, self._master_hb_lost = None, False
+
+    # ---- the state machine --------------------------------------------------------------------
     def _controlword(self, cw: int) -> None:
-        if self.state == "fault":  # only a fault reset leaves the fault state
-            if cw & 0x80:
-                self.state = "switch on disabled"
+        self.received_controlwords.append(cw)
+        rising_reset = bool(cw & 0x80) and not self._last_cw & 0x80
+        self._last_cw = cw
+        if self.state is S.FAULT:
+            if rising_reset and self.fault_cause is None:  # transition 15
+                self.state = S.SWITCH_ON_DISABLED
+                self._store(0x603F, 0, 0)
+                self.node.emcy.reset(0)
+            self._publish()
             return
         if cw & 0x80:
+            return  # a fault reset outside the fault state does nothing
+        command = command_of(cw)
+        nxt = TRANSITIONS.get((self.state, command), self.state)
+        if self.state is S.QUICK_STOP_ACTIVE and command == "enable operation" and self.value(0x605A) in (5, 6, 7, 8):
+            nxt = S.OPERATION_ENABLED  # 16
+        if nxt is S.QUICK_STOP_ACTIVE and self.value(0x605A) in (0, 1, 2, 3, 4):
+            nxt = S.SWITCH_ON_DISABLED  # 12 at once: the quick stop function ends by disabling
+        self.state = nxt
+        self._publish()
+
+    def _fault(self, code: int, register: int) -> None:
+        self.state = S.FAULT_REACTION_ACTIVE  # 13; the reaction is "torque off", done at once
+        self._publish()
+        self.state = S.FAULT  # 14
+        self._store(0x603F, 0, code)
+        self._store(0x1001, 0, register)
+        self._publish()
+        self.node.emcy.send(code, register)
+
+    def _publish(self) -> None:
+        """Statusword, error register and torque from the state."""
+        sw = self.state.value | REMOTE | (VOLTAGE_ENABLED if self.state is not S.SWITCH_ON_DISABLED else 0)
+        if self.warning is not None:
+            sw |= WARNING
+        self._store(0x6041, 0, sw)
+        self._apply_torque()
+
+    def _apply_torque(self) -> None:
+        self.stage.advance_to(self.clock())
+        on = self.state is S.OPERATION_ENABLED and self.node.nmt.state == "OPERATIONAL"
+        permille = self.value(0x6071) if on else 0
+        limit = self.value(0x6072)
+        permille = max(-limit, min(limit, permille))
+        self._store(0x6077, 0, permille)
+        self.stage.set_current(permille / 1000.0 * self.rated_current_a)
+
+    def _abort_connection(self, heartbeat: bool) -> None:
+        """The action of 0x6007 on a lost master (heartbeat) or on leaving NMT operational."""
+        option = self.value(0x6007)
+        if option == 1:
+            self._fault(EMCY_HEARTBEAT, ERR_GENERIC | ERR_COMMUNICATION)
             return
-        if cw & 0x0F == 0x06 or cw & 0x87 == 0x06:
-            self.state = "ready to switch on"
-        elif cw & 0x0F == 0x07 and self.state in ("ready to switch on", "operation enabled", "switched on"):
-            self.state = "switched on"
-        elif cw & 0x0F == 0x0F and self.state in ("switched on", "operation enabled"):
-            self.state = "operation enabled"
-        elif cw & 0x02 == 0:
-            self.state = "switch on disabled"
+        if heartbeat:
+            self.node.emcy.send(EMCY_HEARTBEAT, ERR_GENERIC | ERR_COMMUNICATION)
+        if option == 2 and self.state is not S.FAULT:
+            self._controlword_internal("disable voltage")
+        elif option == 3 and self.state is not S.FAULT:
+            self._controlword_internal("quick stop")
+        self._apply_torque()
 
-    def _apply_current(self) -> None:
-        on = self.state == "operation enabled" and self.nmt == "operational"
-        amperes = self.target_permille / 1000.0 * self.s["rated_current_amperes"] if on else 0.0
-        self.stage.set_current(amperes)
+    def _controlword_internal(self, command: str) -> None:
+        nxt = TRANSITIONS.get((self.state, command), self.state)
+        if nxt is S.QUICK_STOP_ACTIVE and self.value(0x605A) in (0, 1, 2, 3, 4):
+            nxt = S.SWITCH_ON_DISABLED
+        self.state = nxt
+        self._publish()
 
-    def _run(self) -> None:
-        while True:
-            msg = self.bus.recv(0.02)
-            if msg is None:
-                if self._stop.is_set():
-                    return  # stop only once the bus is quiet, so a last command is not lost
-                continue
+    # ---- what tests do to the drive -----------------------------------------------------------
+    def inject_fault(self, code: int, persistent: bool = False) -> None:
+        """A drive fault (e.g. 0x2310 continuous over-current); ``persistent``: its cause stays
+        until `clear_cause`, so fault resets fail until then."""
+        with self.lock:
+            self.fault_cause = code if persistent else None
+            self._fault(code, ERR_GENERIC)
+
+    def clear_cause(self) -> None:
+        with self.lock:
+            self.fault_cause = None
+
+    def inject_warning(self, code: int) -> None:
+        with self.lock:
+            self.warning = code
+            self.node.emcy.send(code, 0)
+            self._publish()
+
+    def clear_warning(self) -> None:
+        with self.lock:
+            self.warning = None
+            self.node.emcy.reset(0)
+            self._publish()
+
+    def stop_heartbeat(self) -> None:
+        """The drive's heartbeat stops (a drive that died or lost the bus)."""
+        self.node.nmt.stop_heartbeat()
+
+    @property
+    def nmt_state(self) -> str:
+        return self.node.nmt.state
+
+    # ---- bus events ---------------------------------------------------------------------------
+    def _on_rpdo(self, can_id, data, timestamp) -> None:
+        with self.lock:
+            if self.node.nmt.state != "OPERATIONAL":
+                return
+            if self.value(0x1400, 2) <= 240:
+                self._pending_rpdo = bytes(data)  # synchronous: actuated at the next SYNC
+            else:
+                self._take_rpdo(bytes(data))
+
+    def _take_rpdo(self, data: bytes) -> None:
+        offset = 0
+        for index, sub, bits in self._mapping(0x1600):
+            raw = data[offset // 8: (offset + bits) // 8]
+            offset += bits
+            if len(raw) * 8 != bits:
+                return  # shorter than its mapping: ignored (CiA 301 would send EMCY 0x8210)
+            if index == 0x6040:
+                self._controlword(self.od[index].decode_raw(raw))
+            self.node.data_store.setdefault(index, {})[sub] = raw
+        self._apply_torque()
+
+    def _on_sync(self, can_id, data, timestamp) -> None:
+        with self.lock:
+            if self.node.nmt.state != "OPERATIONAL":
+                return
             self.stage.advance_to(self.clock())
-            cid = msg.arbitration_id
-            if cid == 0x000 and len(msg.data) >= 2 and msg.data[1] in (0, self.node):
-                self.nmt = {0x01: "operational", 0x80: "pre-operational", 0x02: "stopped"}.get(msg.data[0], self.nmt)
-                self._apply_current()
-            elif cid == 0x600 + self.node:
-                d = bytes(msg.data)
-                index, sub = int.from_bytes(d[1:3], "little"), d[3]
-                size = {0x2F: 1, 0x2B: 2, 0x23: 4}.get(d[0])
-                if size is None:
-                    reply = bytes([0x80]) + d[1:4] + (0x05040001).to_bytes(4, "little")  # command not valid
-                else:
-                    self.objects[(index, sub)] = int.from_bytes(d[4 : 4 + size], "little", signed=True)
-                    reply = bytes([0x60]) + d[1:4] + b"\0\0\0\0"
-                self.bus.send(can.Message(arbitration_id=0x580 + self.node, data=reply, is_extended_id=False))
-            elif cid == 0x200 + self.node and self.nmt == "operational":
-                cw, self.target_permille = struct.unpack("<Hh", bytes(msg.data[:4]))
-                self._controlword(cw)
-                self._apply_current()
-            elif cid == 0x080 and self.nmt == "operational":
-                counts = math.floor(self.stage.x / self.stage.p.lead_m * self.stage.p.counts_per_rev + 0.5)
-                raw = ((counts + 2**31) % 2**32) - 2**31
-                self.bus.send(can.Message(arbitration_id=0x180 + self.node, data=struct.pack("<Hi", self.statusword, raw) + b"\0\0",
-                                          is_extended_id=False))
+            p = self.stage.p
+            counts = math.floor(self.stage.x / p.lead_m * p.counts_per_rev + 0.5)
+            self._store(0x6064, 0, ((counts + 2**31) % 2**32) - 2**31)  # int32, wrapping
+            payload = None
+            self._sync_count += 1
+            cob, trans = self.value(0x1800, 1), self.value(0x1800, 2)
+            if not cob & 0x80000000 and 1 <= trans <= 240 and self._sync_count % trans == 0:
+                payload = b"".join(self.node.get_data(i, s) for i, s, _bits in self._mapping(0x1A00))
+            if self._pending_rpdo is not None:
+                pending, self._pending_rpdo = self._pending_rpdo, None
+                self._take_rpdo(pending)
+        if payload is not None:
+            self.network.send_message(cob & 0x7FF, payload)
+
+    def _on_master_heartbeat(self, can_id, data, timestamp) -> None:
+        with self.lock:
+            self._master_hb_last = self.clock()
+            if self._master_hb_lost:
+                self._master_hb_lost = False
+                self.node.emcy.reset(0)
+
+    def _tick(self) -> None:
+        """Heartbeat consumer timeouts, and leaving NMT operational while enabled."""
+        was_operational = False
+        while not self._stop.wait(0.002):
+            with self.lock:
+                operational = self.node.nmt.state == "OPERATIONAL"
+                if was_operational and not operational and self.state is S.OPERATION_ENABLED:
+                    self._abort_connection(heartbeat=False)
+                was_operational = operational
+                consumer_ms = self.value(0x1016, 1) & 0xFFFF
+                if (self._master_hb_last is not None and not self._master_hb_lost and consumer_ms
+                        and self.clock() - self._master_hb_last > consumer_ms / 1000.0):
+                    self._master_hb_lost = True
+                    self._abort_connection(heartbeat=True)
+                self._apply_torque()
+
+
+def main(argv=None) -> int:
+    """``python -m khe_stage.drivers.can_sim_drive``: the simulated drive as a process of its own,
+    on any python-can bus (a vcan interface, or ``udp_multicast`` between processes)."""
+    import argparse
+    import signal
+
+    p = argparse.ArgumentParser(description="a simulated CiA 402 drive on a CAN bus")
+    p.add_argument("--eds", required=True)
+    p.add_argument("--interface", default="socketcan")
+    p.add_argument("--channel", default="vcan0")
+    p.add_argument("--node-id", type=int, default=1)
+    p.add_argument("--rated-current", type=float, default=1.2, help="amperes at 1000 ‰ of target torque")
+    a = p.parse_args(argv)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    drive = SimulatedDrive(a.eds, a.node_id, a.interface, a.channel, rated_current_a=a.rated_current).start()
+    print(f"simulated drive node {a.node_id} on {a.interface} {a.channel}", flush=True)
+    try:
+        done.wait()
+    except KeyboardInterrupt:
+        pass
+    drive.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -30,7 +30,7 @@ class SimDriver(Driver):
         self.last_code = None
 
     @classmethod
-    def from_config(cls, cfg_driver: dict, clock=time.monotonic) -> "SimDriver":
+    def from_config(cls, cfg_driver: dict, clock=time.monotonic, **_) -> "SimDriver":
         return cls(StageParams.from_config(cfg_driver["sim"]), clock=clock)
 
     def _sync(self) -> None:

@@ -1,4 +1,6 @@
 """The same loop, unchanged, on the PEX back end (stub library) and the CAN back end (virtual bus)."""
+from pathlib import Path
+
 from helpers import rows_of, start_controller, write_config
 from khe_stage.daemon.ops import config
 from khe_stage.daemon.plant.service import make_plant_loop
@@ -30,7 +32,8 @@ def test_closed_loop_on_the_pex_back_end(tmp_path, keyset, stub):
 def test_closed_loop_on_the_can_back_end(tmp_path, keyset):
     cfg_path = write_config(
         tmp_path, keyset=keyset,
-        driver={"name": "can", "can": {"interface": "virtual", "channel": "loop-e2e", "simulate_drive": True, "reply_timeout_s": 0.004}},
+        driver={"name": "can", "can": {"interface": "virtual", "channel": "loop-e2e", "simulate_drive": True, "reply_timeout_s": 0.004,
+                                       "eds": str(Path(__file__).resolve().parent.parent / "config" / "cia402-drive.eds")}},
         reference={"profile": "steps", "steps": [[0.0, 0.01]], "duration_s": 3.0},
     )
     ctl = start_controller(tmp_path, cfg_path)
@@ -43,3 +46,4 @@ def test_closed_loop_on_the_can_back_end(tmp_path, keyset):
     measured = [float(r["y_m"]) for r in rows if r["y_m"] != "nan"]  # (a read that timed out gives no sample)
     assert abs(measured[-1] - 0.01) < 0.002  # the drive node's stage followed the reference
     assert loop.driver.bus is None  # closed: safe state, bus released
+    assert not any(r["fault"].startswith("driver") for r in rows)  # no EMCY, heartbeat or state fault on the way

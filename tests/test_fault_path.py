@@ -15,6 +15,7 @@ from khe_stage.daemon.net import protocol
 from khe_stage.daemon.net.client import ControllerRefused, ControllerUnavailable
 from khe_stage.daemon.plant.loop import SEQ_BASE
 from khe_stage.daemon.plant.record import Component, CycleRecord, EpisodeTracker, Fault, FaultKind, Phase
+from khe_stage.drivers import DriverFault
 from khe_stage.drivers.sim import SimDriver
 
 STEP = {"profile": "steps", "steps": [[0.0, 0.0], [0.2, 0.02]]}  # a 2 cm move at 0.2 s
@@ -263,6 +264,51 @@ def test_rearm_clears_the_latch_and_restarts_from_the_measurement(tmp_path, keys
     assert all(r.fault.kind is FaultKind.LATCHED and r.u_a == 0.0 for r in held)
     assert any(r.reinitialised for r in sink.recs if REARM - 1 <= r.k <= REARM)
     assert not any(r.faults for r in sink.recs if r.k > REARM + 1)
+
+
+class FaultingDriver(RecordingDriver):
+    """Reports a drive fault from 0.3 s until the loop asks for a reset; counts the resets."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.resets, self.faulted, self.t0 = [], False, None
+
+    def faults(self):  # asked once per cycle; times are from the first cycle's
+        if self.t0 is None:
+            self.t0 = self.clock()
+        if not self.faulted and not self.resets and self.clock() - self.t0 >= 0.3:
+            self.faulted = True
+        return [DriverFault("EMCY", 0x2310)] if self.faulted else []
+
+    def reset_faults(self):
+        self.resets.append(self.clock() - self.t0)
+        self.faulted = False
+
+
+@pytest.mark.parametrize("on_fault", ["latch", "resume"])
+def test_a_drive_fault_is_reset_on_rearm_under_latch_and_by_the_loop_under_resume(tmp_path, keyset, on_fault):
+    REARM = 70
+    loop, _, _, _ = virtual_loop(tmp_path, keyset, log=False, driver_class=FaultingDriver, reference=STEP,
+                                 daemon={"on_fault": on_fault})
+    sink = loop.cyclelog = Records()
+
+    def script(seq, part, payload):
+        if on_fault == "latch" and seq == pre_seq(REARM) and part == 0:
+            loop.rearm()
+        return payload
+
+    loop.link.script = script
+    run_virtual(loop, None, 1.0)
+    drv = loop.driver
+    faulted = [r.k for r in sink.recs if r.fault is not None and r.fault.kind is FaultKind.DRIVER]
+    assert faulted and all(r.u_a == 0.0 for r in sink.recs if r.k in faulted)
+    assert len(drv.resets) == 1
+    assert 28 <= faulted[0] <= 32  # from 0.3 s
+    if on_fault == "latch":  # nothing resets the drive until the operator re-arms
+        assert drv.resets[0] >= (REARM - 2) * 0.01 and all(r.u_a == 0.0 for r in sink.recs if faulted[0] <= r.k < REARM)
+    else:  # the loop asked at once, in the first faulted cycle
+        assert faulted == [faulted[0]] and drv.resets[0] < 0.3 + 0.015
+    assert not any(r.faults for r in sink.recs if r.k > (REARM if on_fault == "latch" else faulted[0]) + 2)
 
 
 # ---- accounting ---------------------------------------------------------------------------------

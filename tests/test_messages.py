@@ -10,6 +10,8 @@ import yaml
 
 from helpers import REPO, write_config
 
+EDS = str(REPO / "config" / "cia402-drive.eds")
+
 
 def khe_stage(*args, **kw):
     return subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", *map(str, args)], capture_output=True, text=True,
@@ -39,8 +41,9 @@ def edited(tmp_path, keyset, **changes):
     ("crypto", {"gamma_phi": 0}, ["crypto.gamma_phi", "must be > 0"]),
     ("driver", {"name": "nosuch"}, ["unknown driver 'nosuch'", "sim"]),
     ("driver", {"name": "pex"}, ["pex: cannot load the board libraries"]),
-    ("driver", {"name": "can", "can": {"interface": "socketcan", "channel": "nocan0"}}, ["cannot open socketcan channel nocan0"]),
-], ids=["xi-bounds-inf", "gamma-zero", "unknown-driver", "no-pex-libraries", "no-can-interface"])
+    ("driver", {"name": "can", "can": {"interface": "socketcan", "channel": "nocan0", "eds": EDS}}, ["cannot open socketcan channel nocan0"]),
+    ("driver", {"name": "can", "can": {"interface": "virtual", "channel": "noeds"}}, ["driver.can.eds is required"]),
+], ids=["xi-bounds-inf", "gamma-zero", "unknown-driver", "no-pex-libraries", "no-can-interface", "no-eds"])
 def test_run_refuses_with_a_message(tmp_path, keyset, section, values, fragments):
     refused(khe_stage("run", "--config", edited(tmp_path, keyset, **{section: values}), "--out", tmp_path / "out", "--duration", "0.5"),
             *fragments)

@@ -23,6 +23,7 @@ COMMANDS = {
     "bench": ("bench", "add_arguments", "main", "time Enc / Eval / Dec+ for the paper's Φ (textbook vs optimized)"),
     "bench-metrics": ("bench_metrics", "add_arguments", "main", "cost of the metric updates on the loop's thread, with and without a scraper"),
     "bench-wakeup": ("bench_wakeup", "add_arguments", "main", "how late this machine wakes a blocked vs a spinning process (choice of realtime.wait)"),
+    "bench-can": ("bench_can", "add_arguments", "main", "SYNC → TPDO round trip: the CAN driver's direct receive path vs canopen's notifier"),
     "bench-link": ("bench_link", "add_arguments", "main", "reply times of the controller over a Unix socket and over TCP, side by side"),
     "experiment": ("experiment", "add_arguments", "main", "the paper's experiments on the simulated stage, with figures and report.md"),
     "attack": ("attack", "add_arguments", "main", "EXPERIMENT ONLY: falsify an Enc(Φ̄) component through the controller's attack interface"),
@@ -52,6 +53,7 @@ def main(argv=None) -> int:
     from khe_stage.daemon.ops import journal
 
     journal.configure(logging.DEBUG if ns.verbose else logging.INFO)  # sd-daemon priorities under systemd
+    logging.getLogger("canopen").setLevel(logging.DEBUG if ns.verbose else logging.WARNING)  # a line per SDO at INFO
     try:
         return getattr(mod, run)(args)
     except KeyboardInterrupt:

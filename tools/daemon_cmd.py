@@ -24,9 +24,7 @@ def zero_output(args) -> int:
     cfg = config.load(args.config)
     if cfg["driver"]["name"] == "sim":
         return 0  # nothing outlives a simulated stage
-    drv = drivers.create(cfg["driver"])
-    drv.open()
-    drv.close()
+    drivers.create(cfg["driver"], period_s=cfg["controller"]["Ts"]).zero_output()
     log.info("output set to 0 A on %s", cfg["driver"]["name"])
     return 0
 

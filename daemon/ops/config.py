@@ -264,8 +264,23 @@ SCHEMA = Section(
                         "counts_per_rev": Key("int", "position-actual counts per revolution", 67108864, "counts", min=1),
                         "lead_m": Key("float", "ball-screw lead", 0.010, "m/rev", min=0),
                         "position_sign": Key("int", "+1, or −1 to flip the axis", 1, choices=(1, -1)),
+                        "eds": Key("path", "the drive's EDS or DCF file (relative to this config)", None, nullable=True),
+                        "rpdo_applies": Key("str", "when the drive applies RPDO1: on_receipt (transmission type 255) or "
+                                            "at_sync (type 1; every write is then followed by its own SYNC)", "on_receipt",
+                                            choices=("on_receipt", "at_sync")),
                         "reply_timeout_s": Key("float", "wait for the drive's PDO after SYNC", 0.002, "s", min=1e-4),
                         "sdo_timeout_s": Key("float", "wait for an SDO answer", 0.5, "s", min=1e-3),
+                        "master_node_id": Key("int", "node id whose heartbeat (0x700 + id) the daemon produces", 127, min=1, max=127),
+                        "master_heartbeat_ms": Key("int", "the daemon's heartbeat period", 20, "ms", min=1, max=65535),
+                        "loop_stall_s": Key("float", "while a current stands, the heartbeat stops when the loop has not called "
+                                            "the driver for this long", 0.05, "s", positive=True),
+                        "drive_consumer_timeout_ms": Key("int", "0x1016:01: the drive acts (0x6007) when our heartbeat is "
+                                                         "missing this long", 100, "ms", min=1, max=65535),
+                        "drive_heartbeat_ms": Key("int", "0x1017: the drive's heartbeat period; 3 missed are a fault", 50, "ms",
+                                                  min=1, max=65535),
+                        "abort_connection_option": Key("int", "0x6007: what the drive does when we are gone: 0 nothing, 1 fault, "
+                                                       "2 disable voltage, 3 quick stop", 2, choices=(0, 1, 2, 3)),
+                        "fault_reset_retry_s": Key("float", "least time between two fault-reset walks", 1.0, "s", min=0),
                         "simulate_drive": Key("bool", "run a simulated drive node on the bus (tests, virtual bus)", False),
                     },
                     "CANopen CiA 402 drive in cyclic synchronous torque mode (driver 'can')",

@@ -215,6 +215,7 @@ class PlantLoop:
         self.latched = False
         self._bounds_run = 0
         self._reinit_pending = True
+        self.driver.reset_faults()  # a drive's fault reset, only now under latch
 
     # ---- connection ---------------------------------------------------------------------------
     def _ensure_connected(self, now: float, budget_s: float, first_cycle: int = 0) -> bool:
@@ -349,6 +350,8 @@ class PlantLoop:
             out.fail(Fault(FaultKind.DRIVER, Phase.SENSE, detail=f"read failed: {exc}", known_at=self.now()))
         for f in reported:
             out.fail(Fault(FaultKind.DRIVER, Phase.SENSE, detail=str(f), known_at=self.now()))
+        if reported and not self.latch_policy:
+            self.driver.reset_faults()  # resume: the device is asked to recover by itself (rate-limited there)
         rec.y_m = y
         xi = np.concatenate([self.x_check, [r, y]])
         rec.u_plain_a = float(self.Phi[self.u_row] @ xi) if not math.isnan(y) else math.nan

@@ -50,7 +50,8 @@ def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, drive
     if driver is None:
         from khe_stage import drivers
 
-        driver = drivers.create(cfg["driver"], **({"clock": clock} if clock is not None and cfg["driver"]["name"] == "sim" else {}))
+        driver = drivers.create(cfg["driver"], period_s=cfg["controller"]["Ts"],
+                                **({"clock": clock} if clock is not None and cfg["driver"]["name"] == "sim" else {}))
     cyclelog = CycleLog(log_path, cfg["daemon"]["log_rotate_bytes"], cfg["daemon"]["log_keep_files"]) if log_path else None
     loop = PlantLoop(cfg, driver, pk, skd, design, Reference.from_config(cfg["reference"]), bounds,
                      cyclelog=cyclelog, metrics=metrics, notifier=notifier, consistency=consistency, link=link, clock=clock,
