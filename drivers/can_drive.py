@@ -22,9 +22,9 @@ Shutdown; close: NMT pre-operational too.
 
 **Who owns the receive path.**  canopen's notifier thread serves the set-up (SDO, NMT); then it
 is stopped and the loop's own thread reads the bus directly: each cycle sends SYNC and waits for
-TPDO1 with ``bus.recv``, handling EMCY and heartbeat frames met on the way.  Measured on the
-virtual bus (`khe-stage bench-can`, README), the notifier path adds a thread hand-off to every
-reply; the direct path does not, and keeps the cycle's wait on one thread.
+TPDO1 with ``bus.recv``, handling EMCY and heartbeat frames met on the way.  The notifier path
+adds a thread hand-off to every reply: `khe-stage bench-can` (README) measured it 1.02–1.20× the
+direct path's median round trip (+9 to +69 µs); the direct path also keeps the cycle on one thread.
 
 **How 0 A reaches the motor in time.**  With ``rpdo_applies: on_receipt`` (transmission type 255,
 the default) a target written by the loop — 0 A at a fault included — acts when the frame
@@ -131,6 +131,7 @@ class CanDriver(Driver):
         self.sim_node = None
         self.controlword = CW_SHUTDOWN
         self.statusword = 0
+        self._last_raw = 0
         self.errors: dict[int, int] = {}  # active error EMCYs: code → error register
         self.warnings: set[int] = set()
         self._unwrap = Unwrap32()
@@ -196,7 +197,8 @@ class CanDriver(Driver):
                 if msg.dlc < 6:
                     raise DriverError(f"can: TPDO1 from node {self.node_id} has {msg.dlc} bytes, not 6 (mapping changed?)")
                 self.statusword, raw = struct.unpack_from("<Hi", bytes(msg.data))
-                return raw & 0xFFFFFFFF
+                self._last_raw = raw & 0xFFFFFFFF
+                return self._last_raw
         raise DriverError(f"can: no TPDO1 from node {self.node_id} within {self.s['reply_timeout_s'] * 1e3:.1f} ms after SYNC")
 
     def _rpdo(self, controlword: int, amperes: float) -> None:
@@ -206,15 +208,21 @@ class CanDriver(Driver):
         if self.s["rpdo_applies"] == "at_sync":  # its own SYNC applies it now, not a period later
             self._sync_and_read()
 
-    def _read_state(self) -> int:
-        self._sync_and_read()
-        return self.statusword
+    def _read_state(self, give_up: float) -> int:
+        """The statusword by SYNC and TPDO1; a late TPDO1 is retried until ``give_up`` (the set-up
+        walks are not the loop: one late frame must not abort a start)."""
+        while True:
+            try:
+                self._sync_and_read()
+                return self.statusword
+            except DriverError:
+                if time.monotonic() > give_up:
+                    raise
 
     def _await_state(self, wanted: str, timeout_s: float = 0.5) -> None:
         give_up = time.monotonic() + timeout_s
         while time.monotonic() < give_up:
-            self._sync_and_read()
-            if state_of(self.statusword) == wanted:
+            if state_of(self._read_state(give_up)) == wanted:
                 return
             time.sleep(0.002)
         raise DriverError(f"can: drive node {self.node_id} did not reach '{wanted}' "
@@ -335,7 +343,8 @@ class CanDriver(Driver):
             self._rpdo(CW_SHUTDOWN, 0.0)
             self._await_state("ready to switch on")
             self._unwrap = Unwrap32()
-            self._unwrap.update(self._sync_and_read())
+            self._read_state(time.monotonic() + 0.5)
+            self._unwrap.update(self._last_raw)
         except BaseException:
             self._close_hw()
             raise
@@ -349,7 +358,7 @@ class CanDriver(Driver):
                 raise DriverError(f"can: drive node {self.node_id} is faulted (statusword 0x{self.statusword:04X}"
                                   f"{self._error_text()}); not enabling")
             give_up = time.monotonic() + 1.0
-            while (state := state_of(self._read_state())) != "operation enabled":
+            while (state := state_of(self._read_state(give_up))) != "operation enabled":
                 if time.monotonic() > give_up or state in ("fault", "fault reaction active"):
                     raise DriverError(f"can: drive node {self.node_id} did not reach 'operation enabled' "
                                       f"(statusword 0x{self.statusword:04X}, {state}{self._error_text()})")

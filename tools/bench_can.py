@@ -3,7 +3,8 @@
 The CAN driver's choice (drivers/can_drive.py, "Who owns the receive path"): after the set-up,
 canopen's notifier thread is stopped and the loop's own thread waits for TPDO1 with
 ``bus.recv``.  This measures what that choice saves.  One simulated drive on python-can's virtual
-bus answers both paths; samples alternate between them:
+bus answers both paths; blocks of samples alternate between them (only the measured path's
+receiver is on the bus during its block):
 
     direct    the driver's own cycle read: drain, SYNC, ``bus.recv`` until TPDO1
     notifier  a canopen `Network` with its notifier thread: SYNC, then wait on an event that the
@@ -15,7 +16,6 @@ cost.  On real hardware (socketcan) the drive's answer time adds to both.
 from __future__ import annotations
 
 import contextlib
-import itertools
 import statistics
 import subprocess
 import sys
@@ -26,6 +26,7 @@ from pathlib import Path
 
 def add_arguments(p) -> None:
     p.add_argument("--samples", type=int, default=2000, help="round trips by each path")
+    p.add_argument("--block", type=int, default=100, help="samples per block; the blocks alternate between the paths")
     p.add_argument("--bus", choices=("virtual", "udp_multicast"), default="virtual",
                    help="virtual: the drive in this process; udp_multicast: in a process of its own (needs msgpack)")
     p.add_argument("--eds", default=str(Path(__file__).resolve().parent.parent / "config" / "cia402-drive.eds")
@@ -60,34 +61,42 @@ def main(args) -> int:
     cfg = config.validate({"driver": {"name": "can", "can": {"interface": args.bus, "channel": channel, "simulate_drive": not separate,
                                                                "eds": args.eds, "reply_timeout_s": 0.05}}})
     drv = create(cfg["driver"])
-    net = canopen.Network()
     got = threading.Event()
-    net.subscribe(0x180 + drv.node_id, lambda *_: got.set())
     direct, notifier = [], []
     with contextlib.ExitStack() as stack:
         if drive is not None:
             stack.callback(drive.wait, 5)
             stack.callback(drive.terminate)
         stack.enter_context(drv)
-        net.connect(interface=args.bus, channel=channel)
-        try:
-            for k in itertools.islice(itertools.count(), 2 * args.samples):
-                time.sleep(0.002)  # both paths' copies of the last TPDO1 have been taken by now
-                if k % 2 == 0:
+        # Alternating blocks, with only the measured path's receiver on the bus: a notifier
+        # thread left listening during the direct block would wake for the same TPDO1 and
+        # compete for the GIL at the moment being timed.
+        for block in range(2 * -(-args.samples // args.block)):
+            if block % 2 == 0:
+                drv._drain()  # what queued up for the driver while the notifier block ran
+                for _ in range(args.block):
+                    time.sleep(0.002)
                     t0 = time.perf_counter()
                     drv._sync_and_read()
                     direct.append(time.perf_counter() - t0)
-                else:
-                    got.clear()
-                    t0 = time.perf_counter()
-                    net.send_message(0x080, b"")
-                    if got.wait(0.05):
-                        notifier.append(time.perf_counter() - t0)
-        finally:
-            net.disconnect()
+            else:
+                net = canopen.Network()
+                net.subscribe(0x180 + drv.node_id, lambda *_: got.set())
+                net.connect(interface=args.bus, channel=channel)
+                try:
+                    for _ in range(args.block):
+                        time.sleep(0.002)
+                        got.clear()
+                        t0 = time.perf_counter()
+                        net.send_message(0x080, b"")
+                        if got.wait(0.05):
+                            notifier.append(time.perf_counter() - t0)
+                finally:
+                    net.disconnect()
     us = 1e6
     where = "in a process of its own" if separate else "in this process"
-    print(f"SYNC → TPDO1 on the {args.bus} bus, {args.samples} samples each, interleaved (simulated drive {where})")
+    print(f"SYNC → TPDO1 on the {args.bus} bus, {len(direct)} / {len(notifier)} samples, alternating blocks of {args.block} "
+          f"(simulated drive {where})")
     print(f"  {'path':<9} {'median µs':>10} {'p99 µs':>8}")
     for name, v in (("direct", direct), ("notifier", notifier)):
         print(f"  {name:<9} {statistics.median(v) * us:>10.0f} {_p99(v) * us:>8.0f}")
