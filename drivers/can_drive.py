@@ -345,9 +345,23 @@ class CanDriver(Driver):
             self._unwrap = Unwrap32()
             self._read_state(time.monotonic() + 0.5)
             self._unwrap.update(self._last_raw)
+            self._await_drive_heartbeat()
         except BaseException:
             self._close_hw()
             raise
+
+    def _await_drive_heartbeat(self) -> None:
+        """The drive's first heartbeat after 0x1017 was set: a drive that sends none would read as
+        'heartbeat lost' in every cycle, so it is refused here instead."""
+        wait_s = 3 * self.s["drive_heartbeat_ms"] / 1000.0 + 0.1
+        give_up = time.monotonic() + wait_s
+        while self._drive_nmt is None and time.monotonic() < give_up:
+            msg = self.bus.recv(max(0.0, give_up - time.monotonic()))
+            if msg is not None:
+                self._take(msg)
+        if self._drive_nmt is None:
+            raise DriverError(f"can: no heartbeat from drive node {self.node_id} within {wait_s * 1e3:.0f} ms of setting "
+                              f"0x1017 to {self.s['drive_heartbeat_ms']} ms")
 
     def _enable_hw(self, on: bool) -> None:
         if self.bus is None:

@@ -151,6 +151,14 @@ def test_a_mapping_that_reads_back_differently_is_refused_naming_the_object(lone
         create(sec).open()
 
 
+def test_a_drive_that_sends_no_heartbeat_is_refused_at_open(lone_drive):
+    sec, node = lone_drive
+    node.node.nmt.start_heartbeat = lambda ms: None  # ignores 0x1017
+    with pytest.raises(DriverError, match=r"no heartbeat from drive node 1 within 250 ms of setting 0x1017 to 50 ms"):
+        create(sec).open()
+    assert node.stage.current == 0.0
+
+
 def test_a_drive_found_faulted_is_refused_with_its_error_code_and_not_reset(lone_drive):
     sec, node = lone_drive
     node.inject_fault(0x2310, persistent=False)
