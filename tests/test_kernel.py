@@ -220,3 +220,38 @@ def test_kernel_and_pure_path_agree_on_arbitrary_ciphertexts(keyset, data):
     kv, fv = k_ctrl.verify_many(cts), f_ctrl.verify_many(cts)
     assert [v is BOTTOM for v in kv] == [v is BOTTOM for v in fv]
     assert [(v.t0, v.t1) for v in kv if v is not BOTTOM] == [(v.t0, v.t1) for v in fv if v is not BOTTOM]
+
+
+@pytest.fixture(scope="module")
+def groups_by_length():
+    """Kernel groups at several key lengths (limb counts 1 to 4), with their public keys."""
+    out = []
+    for bits in (40, 64, 120, 200):
+        pk, _, _ = T.gen(bits)
+        bases = [pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1]
+        out.append((pk, kernel._kernel.Group(pk.p, bases, GAMMA_DOMAIN, F_DOMAIN, 8)))
+    return out
+
+
+@needs_kernel
+@settings(max_examples=120, deadline=None)
+@given(data=st.data())
+def test_decs_shared_squaring_chain_gives_pows_results(groups_by_length, data):
+    # dec_dh raises one x0 to four exponents over one squaring chain (Yao's method); exponents up to
+    # the argument limit 2^(8·width) also cover the mpz_powm fallback beyond the chain's range.
+    pk, g = data.draw(st.sampled_from(groups_by_length))
+    p, q, top = pk.p, pk.q, 2 ** (8 * pk.width) - 1
+    exponent = st.one_of(st.integers(0, q - 1), st.integers(0, top), st.sampled_from([0, 1, 2, 15, 16, q - 1, q, top]))
+    x0 = pow(pk.g0, data.draw(st.integers(1, q - 1)), p)
+    eps = pow(pk.g0, data.draw(st.integers(1, q - 1)), p)
+    alpha, kappa_hat, tau0, tau1, kappa_inv = (data.draw(exponent) for _ in range(5))
+    x1, pi_hat = pow(x0, alpha, p), pow(x0, kappa_hat, p)
+    delta = g.gamma(x0, x1, eps, pi_hat)
+    eta = g.f(pow(x0, (tau0 + delta * tau1) % q, p))
+    ct = T.Ciphertext(x0, x1, eps, pi_hat, eta)
+    assume_dh = x1 in range(1, p) and pow(x1, q, p) == 1 and pow(pi_hat, q, p) == 1
+    got = g.dec_dh([ct], alpha, kappa_hat, tau0, tau1, kappa_inv)[0]
+    if assume_dh:
+        assert got == eps * pow(x0, kappa_inv, p) % p
+    wrong = g.dec_dh([ct._replace(x1=x1 * pk.g0 % p)], alpha, kappa_hat, tau0, tau1, kappa_inv)[0]
+    assert wrong is False  # not a DH pair under α: the caller's general path

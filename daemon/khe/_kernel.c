@@ -265,6 +265,104 @@ static void fixed_base_pow(Group *g, Scratch *s, const FixedBase *f, mpz_t out, 
     mpz_import(out, (size_t)n, -1, sizeof(mp_limb_t), 0, 0, acc);
 }
 
+/* r = a² · R^(−1) mod p: mont_mul with GMP's squaring (cheaper than a general product). */
+static void mont_sqr(const Mont *m, mp_limb_t *r, const mp_limb_t *a, mp_limb_t *t) {
+    mp_size_t n = m->n;
+    mpn_sqr(t, a, n);
+    t[2 * n] = 0;
+    for (mp_size_t i = 0; i < n; i++) {
+        mp_limb_t c = mpn_addmul_1(t + i, m->p, n, t[i] * m->pinv);
+        mpn_add_1(t + i + n, t + i + n, n + 1 - i, c);
+    }
+    if (t[2 * n] || mpn_cmp(t + n, m->p, n) >= 0) mpn_sub_n(r, t + n, m->p, n);
+    else mpn_copyi(r, t + n, n);
+}
+
+/* ---- one base, several exponents (Dec: x0^α, x0^κ̂, x0^(τ0+δτ1), x0^(q−κ)) ----------------------
+ * Each mpz_powm would square its way up from x0 on its own: about |q| squarings per exponent.
+ * Here one chain c_j = x0^(2^(w·j)) (|q| squarings in all) serves every exponent, and each
+ * exponent e = Σ d_j 2^(w·j) is then Yao's product: bucket B_d = Π_{j: d_j = d} c_j, and
+ * x0^e = Π_d B_d^d, taken as a running product from d = 2^w − 1 down to 1 (2 · (2^w − 1)
+ * multiplications more).  At 200 bits, w = 4: about 200 + 4 · (47 + 30) = 508 modular products for
+ * four exponents, against 4 · ~245 for four mpz_powm.  Like mpz_powm it is not constant-time in the
+ * exponent (the threat model of this loop is the network, not a local timing observer). */
+#define SHARED_W 4
+#define SHARED_BUCKETS ((1 << SHARED_W) - 1)
+
+typedef struct {
+    int rows;            /* ⌈|q| / w⌉ */
+    mp_limb_t *chain;    /* rows × n: c_j in Montgomery form */
+    mp_limb_t *buckets;  /* SHARED_BUCKETS × n */
+    mp_limb_t *acc, *run, *one, *t; /* n, n, n, 2n + 1 */
+} SharedBase;
+
+static int shared_base_init(Group *g, SharedBase *sb) {
+    mp_size_t n = g->mont.n;
+    sb->rows = (int)((mpz_sizeinbase(g->q, 2) + SHARED_W - 1) / SHARED_W);
+    sb->chain = PyMem_Malloc(sizeof(mp_limb_t) * n * ((size_t)sb->rows + SHARED_BUCKETS + 5) + sizeof(mp_limb_t));
+    if (!sb->chain) { PyErr_NoMemory(); return 0; }
+    sb->buckets = sb->chain + (size_t)sb->rows * n;
+    sb->acc = sb->buckets + (size_t)SHARED_BUCKETS * n;
+    sb->run = sb->acc + n;
+    sb->one = sb->run + n;
+    sb->t = sb->one + n;
+    memset(sb->one, 0, sizeof(mp_limb_t) * n);
+    sb->one[0] = 1;
+    return 1;
+}
+
+static void shared_base_free(SharedBase *sb) { PyMem_Free(sb->chain); }
+
+/* the chain for base x (0 < x < p) */
+static void shared_base_set(Group *g, SharedBase *sb, const mpz_t x) {
+    const Mont *m = &g->mont;
+    mp_size_t n = m->n;
+    mont_from_mpz(m, sb->chain, x, g->p, 1);
+    for (int j = 1; j < sb->rows; j++) {
+        mp_limb_t *c = sb->chain + (size_t)j * n;
+        mont_sqr(m, c, c - n, sb->t);
+        for (int k = 1; k < SHARED_W; k++) mont_sqr(m, c, c, sb->t);
+    }
+}
+
+/* out = x^e for the chain's x (base: the same x as an mpz, for exponents outside 0 ≤ e < 2^(w·rows),
+ * which a well-formed key never has) */
+static void shared_base_pow(Group *g, SharedBase *sb, mpz_t out, const mpz_t base, const mpz_t e) {
+    const Mont *m = &g->mont;
+    mp_size_t n = m->n;
+    if (mpz_sgn(e) < 0 || mpz_sizeinbase(e, 2) > (size_t)sb->rows * SHARED_W) {
+        mpz_powm(out, base, e, g->p);
+        return;
+    }
+    size_t nlimbs = mpz_size(e);
+    unsigned used = 0; /* bit d − 1: bucket d holds a product */
+    for (int j = 0; j < sb->rows; j++) {
+        size_t bit = (size_t)j * SHARED_W, limb = bit / GMP_NUMB_BITS, shift = bit % GMP_NUMB_BITS;
+        if (limb >= nlimbs) break;
+        mp_limb_t d = mpz_getlimbn(e, (mp_size_t)limb) >> shift;
+        if (shift + SHARED_W > GMP_NUMB_BITS && limb + 1 < nlimbs)
+            d |= mpz_getlimbn(e, (mp_size_t)limb + 1) << (GMP_NUMB_BITS - shift);
+        d &= SHARED_BUCKETS;
+        if (!d) continue;
+        mp_limb_t *b = sb->buckets + (d - 1) * n;
+        if (used & (1u << (d - 1))) mont_mul(m, b, b, sb->chain + (size_t)j * n, sb->t);
+        else { mpn_copyi(b, sb->chain + (size_t)j * n, n); used |= 1u << (d - 1); }
+    }
+    if (!used) { mpz_set_ui(out, 1); return; }
+    int run_started = 0, acc_started = 0;
+    for (int d = SHARED_BUCKETS; d >= 1; d--) { /* acc = Π_d B_d^d as Σ over d of the running product */
+        if (used & (1u << (d - 1))) {
+            if (run_started) mont_mul(m, sb->run, sb->run, sb->buckets + (d - 1) * n, sb->t);
+            else { mpn_copyi(sb->run, sb->buckets + (d - 1) * n, n); run_started = 1; }
+        }
+        if (!run_started) continue;
+        if (acc_started) mont_mul(m, sb->acc, sb->acc, sb->run, sb->t);
+        else { mpn_copyi(sb->acc, sb->run, n); acc_started = 1; }
+    }
+    mont_mul(m, sb->acc, sb->acc, sb->one, sb->t); /* out of Montgomery form */
+    mpz_import(out, (size_t)n, -1, sizeof(mp_limb_t), 0, 0, sb->acc);
+}
+
 /* δ = Γ(x0, x1, ε, π̂) mod q, into out. */
 static void gamma_hash(Group *g, Scratch *s, mpz_t out, const mpz_t x0, const mpz_t x1, const mpz_t eps, const mpz_t ph) {
     size_t w = g->width;
@@ -637,6 +735,8 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
     if (!PyArg_ParseTuple(args, "OOOOOO", &cts, &ko[0], &ko[1], &ko[2], &ko[3], &ko[4])) return NULL;
     Scratch s;
     if (!scratch_init(&s, g)) return NULL;
+    SharedBase sb;
+    if (!shared_base_init(g, &sb)) { scratch_free(&s); return NULL; }
     Batch b = {0};
     mpz_t k[5];
     PyObject *out = NULL;
@@ -651,21 +751,22 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
     for (Py_ssize_t i = 0; i < b.n; i++) {
         mpz_t *x = b.x + 4 * i;
         if (!b.ok[i] || !in_group(g, x[0]) || !in_range(g, x[1]) || !in_group(g, x[2]) || !in_range(g, x[3])) continue;
-        mpz_powm(s.a, x[0], k[0], g->p);
+        shared_base_set(g, &sb, x[0]); /* the four exponentiations below share x0's squarings */
+        shared_base_pow(g, &sb, s.a, x[0], k[0]);
         if (mpz_cmp(s.a, x[1]) != 0) {
             /* not a DH pair: the general path if the whole shape holds, else ⊥ (as fast.py) */
             if (in_group(g, x[1]) && in_group(g, x[3])) state[i] = 2;
             continue;
         }
-        mpz_powm(s.a, x[0], k[1], g->p);
+        shared_base_pow(g, &sb, s.a, x[0], k[1]);
         if (mpz_cmp(s.a, x[3]) != 0) continue;
         gamma_hash(g, &s, s.b, x[0], x[1], x[2], x[3]);
         mpz_mul(s.c, s.b, k[3]); mpz_add(s.c, s.c, k[2]); mpz_mod(s.c, s.c, g->q);
-        mpz_powm(s.t, x[0], s.c, g->p);
+        shared_base_pow(g, &sb, s.t, x[0], s.c);
         unsigned char eta[32];
         f_hash(g, &s, eta, s.t);
         if (!equal32(eta, b.eta + 32 * i)) continue;
-        mpz_powm(s.a, x[0], k[4], g->p);
+        shared_base_pow(g, &sb, s.a, x[0], k[4]);
         mpz_mul(m[i], x[2], s.a); mpz_mod(m[i], m[i], g->p);
         state[i] = 1;
     }
@@ -681,6 +782,7 @@ done:
     PyMem_Free(state);
     batch_free(&b);
     mpz_clear_n(k, 5);
+    shared_base_free(&sb);
     scratch_free(&s);
     return out;
 }
