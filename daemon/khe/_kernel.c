@@ -147,10 +147,9 @@ static mp_limb_t neg_inverse(mp_limb_t p0) {
     return (mp_limb_t)0 - x;
 }
 
-/* r = a·b·R^(−1) mod p for a, b < p (r may alias a or b); t: scratch of 2n + 1 limbs. */
-static void mont_mul(const Mont *m, mp_limb_t *r, const mp_limb_t *a, const mp_limb_t *b, mp_limb_t *t) {
+/* r = t·R^(−1) mod p for the 2n-limb product t of two numbers below p (REDC); t[2n] is scratch. */
+static void mont_redc(const Mont *m, mp_limb_t *r, mp_limb_t *t) {
     mp_size_t n = m->n;
-    mpn_mul_n(t, a, b, n);
     t[2 * n] = 0;
     for (mp_size_t i = 0; i < n; i++) {
         mp_limb_t c = mpn_addmul_1(t + i, m->p, n, t[i] * m->pinv); /* makes t[i] zero */
@@ -159,6 +158,12 @@ static void mont_mul(const Mont *m, mp_limb_t *r, const mp_limb_t *a, const mp_l
     /* t[n … 2n] < 2p */
     if (t[2 * n] || mpn_cmp(t + n, m->p, n) >= 0) mpn_sub_n(r, t + n, m->p, n);
     else mpn_copyi(r, t + n, n);
+}
+
+/* r = a·b·R^(−1) mod p for a, b < p (r may alias a or b); t: scratch of 2n + 1 limbs. */
+static void mont_mul(const Mont *m, mp_limb_t *r, const mp_limb_t *a, const mp_limb_t *b, mp_limb_t *t) {
+    mpn_mul_n(t, a, b, m->n);
+    mont_redc(m, r, t);
 }
 
 /* limbs (n, little-endian, zero-padded) of x mod p, times R if `to_mont` */
@@ -172,6 +177,15 @@ static void mont_from_mpz(const Mont *m, mp_limb_t *out, const mpz_t x, const mp
     memset(out, 0, sizeof(mp_limb_t) * m->n);
     if (k) memcpy(out, mpz_limbs_read(t), sizeof(mp_limb_t) * k);
     mpz_clear(t);
+}
+
+/* the w bits of e (e ≥ 0) from bit `bit` on, read from its limbs (a digit may straddle two) */
+static mp_limb_t digit_at(const mpz_t e, size_t bit, size_t w) {
+    size_t nlimbs = mpz_size(e), limb = bit / GMP_NUMB_BITS, shift = bit % GMP_NUMB_BITS;
+    if (limb >= nlimbs) return 0;
+    mp_limb_t d = mpz_getlimbn(e, (mp_size_t)limb) >> shift;
+    if (shift + w > GMP_NUMB_BITS && limb + 1 < nlimbs) d |= mpz_getlimbn(e, (mp_size_t)limb + 1) << (GMP_NUMB_BITS - shift);
+    return d & (((mp_limb_t)1 << w) - 1);
 }
 
 typedef struct {
@@ -242,17 +256,10 @@ static void fixed_base_pow(Group *g, Scratch *s, const FixedBase *f, mpz_t out, 
     const Mont *m = &g->mont;
     mp_size_t n = m->n;
     size_t per = ((size_t)1 << f->window) - 1, w = (size_t)f->window;
-    size_t nlimbs = mpz_size(e);
     mp_limb_t *acc = s->limbs, *one = s->limbs + n, *t = s->limbs + 2 * n;
     int started = 0;
-    for (int r = 0; r < f->rows; r++) {
-        /* the w bits of e from bit r·w on, read from its limbs (a digit may straddle two) */
-        size_t bit = (size_t)r * w, limb = bit / GMP_NUMB_BITS, shift = bit % GMP_NUMB_BITS;
-        if (limb >= nlimbs) break;
-        mp_limb_t d = mpz_getlimbn(e, (mp_size_t)limb) >> shift;
-        if (shift + w > GMP_NUMB_BITS && limb + 1 < nlimbs)
-            d |= mpz_getlimbn(e, (mp_size_t)limb + 1) << (GMP_NUMB_BITS - shift);
-        d &= (mp_limb_t)per;
+    for (int r = 0; r < f->rows && (size_t)r * w < mpz_size(e) * GMP_NUMB_BITS; r++) {
+        mp_limb_t d = digit_at(e, (size_t)r * w, w);
         if (!d) continue;
         const mp_limb_t *entry = f->entries + ((size_t)r * per + d - 1) * n;
         if (started) mont_mul(m, acc, acc, entry, t);
@@ -267,15 +274,8 @@ static void fixed_base_pow(Group *g, Scratch *s, const FixedBase *f, mpz_t out, 
 
 /* r = a² · R^(−1) mod p: mont_mul with GMP's squaring (cheaper than a general product). */
 static void mont_sqr(const Mont *m, mp_limb_t *r, const mp_limb_t *a, mp_limb_t *t) {
-    mp_size_t n = m->n;
-    mpn_sqr(t, a, n);
-    t[2 * n] = 0;
-    for (mp_size_t i = 0; i < n; i++) {
-        mp_limb_t c = mpn_addmul_1(t + i, m->p, n, t[i] * m->pinv);
-        mpn_add_1(t + i + n, t + i + n, n + 1 - i, c);
-    }
-    if (t[2 * n] || mpn_cmp(t + n, m->p, n) >= 0) mpn_sub_n(r, t + n, m->p, n);
-    else mpn_copyi(r, t + n, n);
+    mpn_sqr(t, a, m->n);
+    mont_redc(m, r, t);
 }
 
 /* ---- one base, several exponents (Dec: x0^α, x0^κ̂, x0^(τ0+δτ1), x0^(q−κ)) ----------------------
@@ -334,15 +334,9 @@ static void shared_base_pow(Group *g, SharedBase *sb, mpz_t out, const mpz_t bas
         mpz_powm(out, base, e, g->p);
         return;
     }
-    size_t nlimbs = mpz_size(e);
     unsigned used = 0; /* bit d − 1: bucket d holds a product */
-    for (int j = 0; j < sb->rows; j++) {
-        size_t bit = (size_t)j * SHARED_W, limb = bit / GMP_NUMB_BITS, shift = bit % GMP_NUMB_BITS;
-        if (limb >= nlimbs) break;
-        mp_limb_t d = mpz_getlimbn(e, (mp_size_t)limb) >> shift;
-        if (shift + SHARED_W > GMP_NUMB_BITS && limb + 1 < nlimbs)
-            d |= mpz_getlimbn(e, (mp_size_t)limb + 1) << (GMP_NUMB_BITS - shift);
-        d &= SHARED_BUCKETS;
+    for (int j = 0; j < sb->rows && (size_t)j * SHARED_W < mpz_size(e) * GMP_NUMB_BITS; j++) {
+        mp_limb_t d = digit_at(e, (size_t)j * SHARED_W, SHARED_W);
         if (!d) continue;
         mp_limb_t *b = sb->buckets + (d - 1) * n;
         if (used & (1u << (d - 1))) mont_mul(m, b, b, sb->chain + (size_t)j * n, sb->t);
