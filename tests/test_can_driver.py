@@ -229,8 +229,9 @@ def test_the_drive_stops_by_itself_when_the_loop_stalls_with_a_current_standing(
     drv, node = enabled
     cycles(drv, 3, 0.6)
     assert node.stage.current == pytest.approx(0.6)
-    time.sleep(0.4)  # no call: past loop_stall_s (50 ms) the heartbeat stops; 100 ms later the drive acts
-    assert node.state.name == "SWITCH_ON_DISABLED" and node.stage.current == 0.0  # 0x6007 = 2: disable voltage
+    t0 = time.monotonic()  # no call: past loop_stall_s (50 ms) the heartbeat stops; 100 ms later the drive acts
+    assert eventually(lambda: node.state.name == "SWITCH_ON_DISABLED", 2.0) and node.stage.current == 0.0  # 0x6007 = 2
+    assert time.monotonic() - t0 >= 0.1  # not before the consumer time ran out
     seen = cycles(drv, 3, 0.6)
     assert any("left operation enabled" in f.what for f in seen[-1])
     drv.reset_faults()  # the heartbeat is back; the walk enables again
