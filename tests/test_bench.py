@@ -29,6 +29,8 @@ def test_bench_reports_the_floor_and_the_kernel():
 
     r = json.loads(run("--bits", "64", "--trials", "3", "--reference-trials", "1", "--json").stdout)
     assert r["kernel"] == kernel.name() and r["exp_us"] > 0
+    # one limb at 64 bits: the general Montgomery product (the MULX one is for 4-limb keys)
+    assert r["arith"] == ("mpn" if kernel.compiled_available() and not kernel.FORCED_PURE else "gmpy2")
     assert r["floor_exps"] == {"plant": 4 * 84 + 7 * 14, "controller": 5 * 14 + 7 * 84}
     for side in ("plant", "controller"):
         o = r["optimized"][side]

@@ -255,3 +255,85 @@ def test_decs_shared_squaring_chain_gives_pows_results(groups_by_length, data):
         assert got == eps * pow(x0, kappa_inv, p) % p
     wrong = g.dec_dh([ct._replace(x1=x1 * pk.g0 % p)], alpha, kappa_hat, tau0, tau1, kappa_inv)[0]
     assert wrong is False  # not a DH pair under α: the caller's general path
+
+
+def _cpu_has_mulx_adx() -> bool:
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        return False
+    return "bmi2" in flags and "adx" in flags
+
+
+@needs_kernel
+def test_the_mulx_product_runs_wherever_the_cpu_has_it():
+    # So that its equality tests below never skip silently on an x86-64 CI machine.
+    if _cpu_has_mulx_adx() and os.uname().machine == "x86_64":
+        assert kernel._kernel.MULX == 1
+    if not kernel._kernel.MULX:
+        with pytest.raises(ValueError, match="BMI2 and ADX"):
+            kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="mulx")
+
+
+@pytest.fixture(scope="module")
+def four_limb_groups():
+    """Both Montgomery products on 4-limb moduli at the edges of that size, where the carries of
+    t < 2p differ: just above 2^192, the 200-bit keys', and just below 2^255 and 2^256."""
+    import gmpy2
+
+    moduli = [int(gmpy2.next_prime(2**192)), T.gen(200)[0].p, int(gmpy2.prev_prime(2**255)), int(gmpy2.prev_prime(2**256))]
+    out = []
+    for p in moduli:
+        bases = [pow(3 + k, 2, p) for k in range(6)]  # squares: in G for any odd prime p
+        arith = ("mpn", "mulx") if kernel._kernel.MULX else ("mpn",)
+        out.append((p, bases, {a: kernel._kernel.Group(p, bases, GAMMA_DOMAIN, F_DOMAIN, 4, arith=a) for a in arith}))
+    return out
+
+
+@needs_kernel
+def test_four_limb_groups_use_the_product_asked_for(four_limb_groups):
+    for _p, _bases, groups in four_limb_groups:
+        assert {a: g.arith for a, g in groups.items()} == {a: a for a in groups}
+    small = kernel._kernel.Group(T.gen(120)[0].p, None, GAMMA_DOMAIN, F_DOMAIN, 8)
+    assert small.arith == "mpn"  # two limbs: the general path
+
+
+@needs_kernel
+@settings(max_examples=80, deadline=None)
+@given(data=st.data())
+def test_every_4_limb_operation_equals_pow_with_either_product(four_limb_groups, data):
+    # Fixed-base powers (randomizers, Enc), the shared chain (Dec), the two chains of verify and
+    # the windowed power of Eval, each against Python's pow, on both Montgomery products.
+    p, bases, groups = data.draw(st.sampled_from(four_limb_groups))
+    q = (p - 1) // 2
+    element = st.integers(1, p - 1).map(lambda v: pow(v, 2, p))
+    exponent = st.one_of(st.integers(0, q - 1), st.sampled_from([0, 1, 2, 15, 16, 17, q - 2, q - 1]))
+    e, x0, eps = data.draw(exponent), data.draw(element), data.draw(element)
+    k = data.draw(st.sampled_from([0, 5]))
+    alpha, kappa_hat, tau0, tau1, kappa_inv = (data.draw(exponent) for _ in range(5))
+    kt = [data.draw(exponent) for _ in range(4)]
+    x1, pi_hat = pow(x0, alpha, p), pow(x0, kappa_hat, p)
+    prepared = [data.draw(element) for _ in range(6)]
+    right = [data.draw(element) for _ in range(6)]
+    for g in groups.values():
+        assert g.pow_fixed(k, e) == pow(bases[k], e % q, p)
+        # Dec over the shared chain
+        delta = g.gamma(x0, x1, eps, pi_hat)
+        eta = g.f(pow(x0, (tau0 + delta * tau1) % q, p))
+        assert g.dec_dh([(x0, x1, eps, pi_hat, eta)], alpha, kappa_hat, tau0, tau1, kappa_inv) == [eps * pow(x0, kappa_inv, p) % p]
+        # verify: T0 = x0^k̃00 x1^k̃01, T1 = x0^k̃10 x1^k̃11, and η = f(T0 T1^δ)
+        t0 = pow(x0, kt[0], p) * pow(x1, kt[1], p) % p
+        t1 = pow(x0, kt[2], p) * pow(x1, kt[3], p) % p
+        good = (x0, x1, eps, pi_hat, g.f(t0 * pow(t1, delta, p) % p))
+        assert g.verify([good, good[:4] + (bytes(32),)], *kt) == [(t0, t1), None]
+        # Eval's online half: products, then η = f(T0 T0' (T1 T1')^δ)
+        xs = [a * b % p for a, b in zip(prepared[:4], right[:4])]
+        d = g.gamma(*xs)
+        eta = g.f(prepared[4] * right[4] % p * pow(prepared[5] * right[5] % p, d, p) % p)
+        assert g.eval(*prepared, *right) == (*xs, eta)
+
+
+@needs_kernel
+def test_the_arith_argument_is_checked():
+    with pytest.raises(ValueError, match="arith"):
+        kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="fast")

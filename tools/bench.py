@@ -189,6 +189,7 @@ def bench_bits(bits: int, trials: int, progress=None, reference_trials: int | No
     exp_us = 1e6 * statistics.median(exp_s)
     out = {"bits": bits, "trials": trials, "reference_trials": len(samples["textbook"]["total_ms"]),
            "gamma_phi": gamma_phi, "gamma_xi": gamma_xi, "kernel": kernel.name(),
+           "arith": getattr(sides["optimized"][0].khe, "arith", "gmpy2"),  # the Montgomery product at this length
            "exp_us": exp_us, "floor_exps": dict(FLOOR_EXPS), "floor": FLOOR_TEXT}
     for name, s in samples.items():
         out[name] = {key: _stats(v) for key, v in s.items() if not key.startswith(("plant_", "controller_"))}

@@ -13,7 +13,9 @@ equality test on both against the textbook oracle).  Two things differ in *how*:
 - numbers are Python ints (the C side converts them to its own GMP's numbers; gmpy2's wheels
   carry another GMP, and the two never share a number).
 
-Set ``KHE_STAGE_KERNEL=gmpy2`` to run the pure path on a machine that has the compiled one.
+Set ``KHE_STAGE_KERNEL=gmpy2`` to run the pure path on a machine that has the compiled one, and
+``KHE_STAGE_ARITH=mpn`` to keep the compiled kernel but give up its 4-limb MULX product (keys of
+193–256 bits on x86-64 CPUs with BMI2 and ADX) for GMP's general mpn calls, e.g. to compare the two.
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ else:
     _WHY_NOT = ""
 
 FORCED_PURE = os.environ.get("KHE_STAGE_KERNEL", "").strip().lower() == "gmpy2"
+ARITH = "mpn" if os.environ.get("KHE_STAGE_ARITH", "").strip().lower() == "mpn" else "auto"
 WINDOW_BITS = 8
 
 
@@ -50,7 +53,9 @@ def name(pure: bool | None = None) -> str:
         return f"gmpy2 ({_WHY_NOT})"
     if pure:
         return "gmpy2 (KHE_STAGE_KERNEL=gmpy2)"
-    return f"c-gmp {_kernel.GMP_VERSION}"
+    if ARITH == "mpn":
+        return f"c-gmp {_kernel.GMP_VERSION} (KHE_STAGE_ARITH=mpn)"
+    return f"c-gmp {_kernel.GMP_VERSION}" + (" (MULX product at 193–256 bits)" if _kernel.MULX else "")
 
 
 def make(pk: PublicKey, skh: HomomorphicKey | None = None, skd: DecryptionKey | None = None, pure: bool | None = None):
@@ -73,7 +78,8 @@ class KernelKHE(FastKHE):
             raise RuntimeError(name())
         super().__init__(pk, skh=skh, skd=skd)
         self._group = _kernel.Group(pk.p, [pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1],
-                                    GAMMA_DOMAIN, F_DOMAIN, window)
+                                    GAMMA_DOMAIN, F_DOMAIN, window, arith=ARITH)
+        self.arith = self._group.arith  # "mulx" or "mpn": the Montgomery product this key length gets
         self._p_int, self._q_int = int(pk.p), int(pk.q)
         if self._has_skh:
             self._kt_int = tuple(int(v) for v in self._kt)
