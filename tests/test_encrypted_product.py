@@ -189,3 +189,54 @@ def test_refill_finishes_while_a_component_is_falsified(paper_setup):
     while not engine.refill(budget=4):
         calls += 1
         assert calls < 10
+
+
+def _sums_by(engine, plant, rows, cols, enc_xi, by_column):
+    """Per-row exact sums of one answer, its parts' ⊥ lists, and the parts' shapes."""
+    acc, lists, shapes = {}, [], []
+    for part, last, bottoms, out, _ in engine.answer(rows, cols, enc_xi, by_column=by_column):
+        part_cols = [cols[part]] if by_column else cols
+        res = plant.dec_plus(out, part_cols)
+        for i, v in res.acc.items():
+            acc[i] = v if i not in acc else (None if v is None or acc[i] is None else acc[i] + v)
+        lists.append(sorted(bottoms))
+        shapes.append((part, last, sorted(out), [len(p) for p in out.values()]))
+    return acc, lists, shapes
+
+
+def test_an_answer_by_column_sums_to_the_answer_by_row_and_to_the_oracle(paper_setup):
+    # The pre-evaluation's reply order (protocol: EVAL order 1): a part per column, every row in
+    # it; the rows' sums over the parts are the sums by row, exactly, and the oracle's.
+    pk, skd, skh, enc_phi = paper_setup
+    plant = engines.PlantCrypto(pk, skd, GP, GX, 7)
+    engine = engines.ControllerEngine(pk, skh, enc_phi)
+    xi = [0.011, -0.02, 0.3, 0.0, -0.7, 0.05, 0.012]
+    rows, cols = [5, 0, 1, 2, 3, 4], [0, 1, 2, 3, 4, 5]
+    enc_xi = plant.encrypt_xi([xi[j] for j in cols])
+    by_row, _, row_shapes = _sums_by(engine, plant, rows, cols, enc_xi, False)
+    by_col, _, col_shapes = _sums_by(engine, plant, rows, cols, enc_xi, True)
+    assert by_col == by_row and None not in by_col.values()
+    oracle = ep.dec_plus_textbook(pk, skd, [[pair for q, pair in enumerate(r) if q in cols] for r in enc_phi.cts], 1)  # shape only
+    assert set(oracle.acc) == set(by_col)
+    want = {i: sum(PAPER_PHI[i][j] * xi[j] for j in cols) for i in rows}
+    assert all(abs(plant.value(by_col[i]) - want[i]) < 1e-6 for i in rows)
+    assert col_shapes == [(q, q == 5, sorted(rows), [1] * 6) for q in range(6)]  # all rows, one pair, per part
+    assert row_shapes == [(q, q == 5, [i], [6]) for q, i in enumerate(rows)]
+
+
+def test_by_column_a_falsified_xi_is_named_from_its_own_part_on(paper_setup):
+    # Each column's ξ is verified just before its products: the parts before it cannot know, the
+    # ⊥ list grows from its part on, and only its products fail.
+    pk, skd, skh, enc_phi = paper_setup
+    plant = engines.PlantCrypto(pk, skd, GP, GX, 7)
+    engine = engines.ControllerEngine(pk, skh, enc_phi)
+    cols = [0, 1, 2, 3, 4, 5]
+    enc_xi = plant.encrypt_xi([0.02] * 6)
+    c = enc_xi[3][0]
+    enc_xi[3] = (c._replace(eps=c.eps * 4 % pk.p), enc_xi[3][1])
+    acc, lists, _ = _sums_by(engine, plant, list(range(6)), cols, enc_xi, True)
+    named = sorted((i, 4, 1) for i in range(1, 7))
+    assert lists[:3] == [[], [], []] and lists[3:] == [named] * 3
+    assert all(v is None for v in acc.values())  # every row has a product of column 4 in it
+    with pytest.raises(ValueError, match="by row only"):
+        next(engine.answer(list(range(6)), cols, enc_xi, compute_anyway=lambda *a: None, by_column=True))

@@ -384,9 +384,9 @@ def fake_controller(address_, engine, pk, behaviours, current, log_path):
                     k = protocol.cycle_of_seq(seq, first_cycle)
                     if k is not None:  # "2k+1" numbers the requests across connections: 2k pre, 2k+1 y column
                         log.write(f"{2 * k + seq % 2} {current.value!r}\n")
-                    rows, cols, enc_xi = protocol.unpack_eval(payload, engine.m, engine.n, w)
+                    rows, cols, enc_xi, by_column = protocol.unpack_eval(payload, engine.m, engine.n, w)
                     kind = behaviours.get(k) if k is not None and seq % 2 == 1 else None
-                    for part, last, bottoms, out, forced in engine.answer(rows, cols, enc_xi):
+                    for part, last, bottoms, out, forced in engine.answer(rows, cols, enc_xi, by_column=by_column):
                         data = protocol.frame(protocol.EVAL_PART, seq, protocol.pack_part(part, last, bottoms, out, w))
                         if kind is None or part == 0:
                             conn.sendall(data)
@@ -520,3 +520,50 @@ def test_under_latch_a_late_reply_latches_unless_detection_is_ignored(tmp_path, 
         assert after and not any(r.faults for r in after)
     else:
         assert after and all(r.fault is not None and r.fault.kind is FaultKind.LATCHED for r in after)
+
+
+def test_the_pre_evaluation_comes_by_column_and_a_repeated_part_is_refused(tmp_path, keyset):
+    # The pre-evaluation's parts each carry one column for every row.  A part repeated within the
+    # exchange (here part 0 again in place of part 1) would add valid products twice into a row's
+    # sum: it is refused, the cycle it was for is zeroed from its sample, and the loop goes on.
+    # (Relabelled as another column instead, its products pass every KHE check; the consistency
+    # check catches that, as it catches a relabelled row: tests/test_position_binding.py.)
+    K = 50
+    seen = {}
+
+    def script(seq, part, payload):
+        if seq == pre_seq(K) and part == 0:
+            seen["part 0"] = payload
+            seen["shape"] = {i: len(p) for i, p in protocol.unpack_part(payload, 1, keyset[0].width).rows.items()}
+        if seq == pre_seq(K) and part == 1:
+            return seen["part 0"]
+        return payload
+
+    loop, sink, _ = virtual(tmp_path, keyset, script)
+    assert seen["shape"] == {i: 1 for i in range(6)}  # every row, one pair: column 1
+    rec = sink.by_k()[K]  # pre_seq(K) is the pre-evaluation for cycle K
+    assert (rec.fault.kind, rec.fault.phase) == (FaultKind.REFUSED, Phase.PRE) and "repeats" in rec.fault.detail
+    assert rec.first_write_a == 0.0 and rec.u_a == 0.0
+    assert not sink.by_k()[K - 1].faults and not any(sink.by_k()[k].faults for k in range(K + 2, K + 20))
+
+
+@pytest.mark.parametrize("check", [False, True])
+def test_two_pre_evaluation_parts_swapped_pass_khe_and_the_consistency_check_catches_them(tmp_path, keyset, check):
+    # By column, a part's column is its index: parts 1 and 2 with their indices swapped put
+    # column 2's products in column 3's place and back.  Every tag is valid and each row's sum
+    # is even the same (a sum does not care where its terms came from), so KHE alone sees
+    # nothing; the plant's consistency check (it knows Φ̄ and ξ̄) names exactly those products.
+    K = 50
+
+    def script(seq, part, payload):
+        if seq == pre_seq(K) and part in (1, 2):
+            return bytes([3 - part]) + payload[1:]
+        return payload
+
+    loop, sink, _ = virtual(tmp_path, keyset, script, daemon={"consistency_check": check})
+    rec = sink.by_k()[K]
+    if not check:
+        assert not rec.faults and not rec.bottoms  # KHE alone: nothing to see
+        return
+    assert (rec.fault.kind, rec.fault.phase) == (FaultKind.CONSISTENCY, Phase.PRE) and rec.first_write_a == 0.0
+    assert {c.j for c in rec.bottoms} == {2, 3} and all(c.where == "consistency" for c in rec.bottoms)

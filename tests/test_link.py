@@ -206,7 +206,7 @@ def test_hello_round_trips_and_an_old_version_is_refused_clearly(tmp_path, keyse
         s.sendall(old)
         ftype, _, payload = protocol.read_frame(s, 1 << 20)
         code, msg = protocol.parse_error(payload)
-        assert ftype == protocol.ERROR and code == protocol.E_MAGIC and "version 1 is not supported" in msg and "version 2" in msg
+        assert ftype == protocol.ERROR and code == protocol.E_MAGIC and "version 1 is not supported" in msg and f"version {protocol.VERSION}" in msg
     finally:
         ctl.stop()
 

@@ -9,7 +9,7 @@ import pytest
 from helpers import run_virtual, virtual_loop
 from khe_stage.daemon.net import protocol
 from khe_stage.daemon.plant.record import FaultKind, Phase
-from khe_stage.tools.mitm import Mitm
+from khe_stage.tools.mitm import Mitm, request_layout
 
 K = 40
 WINDOW = {"t0_s": K * 0.01, "t1_s": (K + 1) * 0.01}  # the exchanges of cycle K (its pre-evaluation, its y column)
@@ -21,8 +21,7 @@ def through(mitm: Mitm, only_y: bool = False):
     cols_of = {}
 
     def request_script(seq, payload):
-        k = payload[0]
-        cols_of[seq] = list(payload[2 + k : 2 + k + payload[1 + k]])  # the plant's own column list
+        cols_of[seq] = request_layout(payload)  # the plant's own column list and reply order
         if only_y and seq % 2 == 0:
             return payload
         return mitm._request(protocol.frame(protocol.EVAL, seq, payload)[:12], payload)[12:]
@@ -107,7 +106,7 @@ def test_every_matching_mitm_rule_applies_in_file_order(keyset):
     enc_xi = plant.encrypt_xi([0.01])
     part, last, bottoms, out, forced = next(engine.answer([5], [6], enc_xi))
     payload = protocol.pack_part(part, last, bottoms, out, pk.width)
-    _, frames = mitm._reply(protocol.frame(protocol.EVAL_PART, seq, payload)[:12], payload, {seq: [6]}, 0.0)
+    _, frames = mitm._reply(protocol.frame(protocol.EVAL_PART, seq, payload)[:12], payload, {seq: ([6], False)}, 0.0)
     got = protocol.unpack_part(frames[0][12:], 1, pk.width).rows[5][0][1]
     assert got.eps == out[5][0][1].eps * 15 % pk.p  # both rules, λ = 3 · 5
     assert mitm.applied == [(K, "psi_eps"), (K, "psi_eps")]  # and only what acted is recorded

@@ -88,13 +88,13 @@ def test_the_protocol_docstrings_example_exchange():
     assert protocol.Hello.unpack(frames["HELLO_OK"][12:]) == hello
     pair = (ct(V["enc"][0]["enc"]), ct(V["enc"][1]["enc"]))
     assert frames["EVAL"] == protocol.frame(protocol.EVAL, 9, protocol.pack_eval([5, 0, 1, 2, 3, 4], [6], [pair], W))
-    rows, cols, enc_xi = protocol.unpack_eval(frames["EVAL"][12:], 6, 7, W)
-    assert rows == [5, 0, 1, 2, 3, 4] and cols == [6] and [tuple(c) for c in enc_xi[0]] == [tuple(c) for c in pair]
+    rows, cols, enc_xi, by_column = protocol.unpack_eval(frames["EVAL"][12:], 6, 7, W)
+    assert rows == [5, 0, 1, 2, 3, 4] and cols == [6] and not by_column and [tuple(c) for c in enc_xi[0]] == [tuple(c) for c in pair]
     part = protocol.unpack_part(frames["EVAL_PART"][12:], 1, W)
     assert part.part == 0 and not part.last and part.eval_bottoms == []
     assert [tuple(c) for c in part.rows[5][0]] == [tuple(ct(V["eval"][i]["eval"])) for i in (0, 1)]
     magic, version, ftype, seq, length = protocol.HEADER.unpack(frames["EVAL_PART"][:12])
-    assert (magic, version, ftype, seq, length) == (b"KS", 2, 0x82, 9, len(frames["EVAL_PART"]) - 12)
+    assert (magic, version, ftype, seq, length) == (b"KS", 3, 0x82, 9, len(frames["EVAL_PART"]) - 12)
 
 
 def test_sequence_numbers_at_the_u32_boundary():
@@ -109,3 +109,16 @@ def test_sequence_numbers_at_the_u32_boundary():
     f = protocol.frame(protocol.EVAL, protocol.SEQ_LIMIT, b"")
     assert protocol.HEADER.unpack(f)[3] == protocol.SEQ_LIMIT
     assert protocol.cycle_of_seq(protocol.SEQ_BASE - 1) is None  # a warm-up
+
+
+def test_evals_reply_order_round_trips_and_a_bad_one_is_refused():
+    from khe_stage.daemon.net import protocol
+
+    pair = (ct(V["enc"][0]["enc"]), ct(V["enc"][1]["enc"]))
+    for by_column in (False, True):
+        payload = protocol.pack_eval([5, 0], [3], [pair], W, by_column)
+        assert protocol.unpack_eval(payload, 6, 7, W)[3] is by_column
+    bad = bytearray(protocol.pack_eval([5, 0], [3], [pair], W))
+    bad[5] = 2  # the order byte: after k, 2 rows, c, 1 column
+    with pytest.raises(protocol.ProtocolError, match="order"):
+        protocol.unpack_eval(bytes(bad), 6, 7, W)

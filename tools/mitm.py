@@ -97,7 +97,7 @@ class Mitm:
         if not rules:
             return head + payload
         k = protocol.cycle_of_seq(seq, self.first_cycle)
-        rows, cols, enc_xi = protocol.unpack_eval(payload, self.m, self.n, self.pk.width)
+        rows, cols, enc_xi, by_column = protocol.unpack_eval(payload, self.m, self.n, self.pk.width)
         enc_xi = [list(p) for p in enc_xi]
         for r in rules:
             kind = r["kind"]
@@ -126,7 +126,7 @@ class Mitm:
                 qa, qb = cols.index(a), cols.index(b)
                 enc_xi[qa], enc_xi[qb] = enc_xi[qb], enc_xi[qa]
             self.applied.append((k, kind))
-        return protocol.frame(ftype, seq, protocol.pack_eval(rows, cols, enc_xi, self.pk.width))
+        return protocol.frame(ftype, seq, protocol.pack_eval(rows, cols, enc_xi, self.pk.width, by_column))
 
     def _reply(self, head: bytes, payload: bytes, cols_of: dict, arrived: float):
         """(due time, frames to send the plant instead of this one); frames may be empty."""
@@ -141,13 +141,16 @@ class Mitm:
             return due, [frame]
         part = None
         if ftype == protocol.EVAL_PART and self.pk is not None and seq in cols_of:
-            part = protocol.unpack_part(payload, len(cols_of[seq]), self.pk.width)
+            request_cols, by_column = cols_of[seq]
+            part = protocol.unpack_part(payload, 1 if by_column else len(request_cols), self.pk.width)
+            # the columns this part carries, as the plant will read them
+            part_cols = request_cols if not by_column else request_cols[part.part : part.part + 1]
         changed = False
         for r in rules:
             kind = r["kind"]
             if kind == "psi_eps" and part is not None:
                 i, j, t = (x - 1 for x in r["component"])
-                cols = cols_of[seq]
+                cols = part_cols
                 if i in part.rows and j in cols:
                     q = cols.index(j)
                     pair = list(part.rows[i][q])
@@ -223,9 +226,7 @@ class Mitm:
                     except protocol.ProtocolError:
                         pass
                 if ftype == protocol.EVAL and len(payload) > 1:
-                    k = payload[0]
-                    c = payload[1 + k] if len(payload) > 1 + k else 0
-                    cols_of[seq] = list(payload[2 + k : 2 + k + c])
+                    cols_of[seq] = request_layout(payload)
                 dst.sendall(self._request(head, payload) if self.pk is not None else head + payload)
                 if len(cols_of) > 64:  # keep the latest requests' column lists only
                     del cols_of[min(cols_of)]
@@ -277,6 +278,15 @@ class Mitm:
             out.put(None)
             src.close()
             dst.close()
+
+
+def request_layout(payload: bytes) -> tuple[list[int], bool]:
+    """(the plant's own column list, whether the reply comes by column) of an EVAL payload, read
+    before any rule rewrites it: how the plant will read the parts that answer it."""
+    k = payload[0]
+    c = payload[1 + k] if len(payload) > 1 + k else 0
+    order = payload[2 + k + c] if len(payload) > 2 + k + c else protocol.BY_ROW
+    return list(payload[2 + k : 2 + k + c]), order == protocol.BY_COLUMN
 
 
 def part_index(frame: bytes) -> int:

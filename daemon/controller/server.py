@@ -218,15 +218,17 @@ class ControllerServer:
 
     def _eval(self, conn, seq: int, payload: bytes, cycle: int | None) -> None:
         t0 = time.perf_counter()
-        rows, cols, enc_xi = protocol.unpack_eval(payload, self.engine.m, self.engine.n, self.pk.width)
+        rows, cols, enc_xi, by_column = protocol.unpack_eval(payload, self.engine.m, self.engine.n, self.pk.width)
+        if by_column and self.compute_anyway is not None:
+            raise protocol.ProtocolError(protocol.E_MALFORMED, "this experiment-only controller answers by row only")
         self.requests += 1
         if self.attack is not None:
             self.attack.apply(self.engine, cycle)
         w = self.pk.width
         bottoms = []
-        # One part per row, in the plant's order: the plant decrypts row i while row i+1 is
-        # evaluated here, and actuates as soon as the first (u) row is in.
-        for part, last, bottoms, out, forced in self.engine.answer(rows, cols, enc_xi, self.compute_anyway):
+        # One part per row (or column), in the plant's order: the plant decrypts one part while
+        # the next is evaluated here, and actuates as soon as the first (u) row is in.
+        for part, last, bottoms, out, forced in self.engine.answer(rows, cols, enc_xi, self.compute_anyway, by_column=by_column):
             if forced:  # EXPERIMENT ONLY (detection ignored): the refused products, in a frame of their own
                 conn.sendall(protocol.frame(protocol.UNCHECKED, seq, protocol.pack_unchecked(rows[part], forced, w)))
             conn.sendall(protocol.frame(protocol.EVAL_PART, seq, protocol.pack_part(part, last, bottoms, out, w)))

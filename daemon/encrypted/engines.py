@@ -89,14 +89,23 @@ class ControllerEngine:
         return out
 
 
-    def answer(self, rows: list[int], cols: list[int], enc_xi, compute_anyway=None):
+    def answer(self, rows: list[int], cols: list[int], enc_xi, compute_anyway=None, by_column: bool = False):
         """The reply to one request, part by part: yields (part, last, eval_bottoms, {i: row},
-        forced) for each requested row in the requested order (u row first).
+        forced) for each requested row in the requested order (u row first), or with
+        ``by_column`` for each requested column, {i: [its one pair]} over the requested rows.
 
-        ``eval_bottoms`` lists every component (i, j, θ), 1-based, of the requested columns and
-        *all* rows for which Eval returns ⊥; it goes into every part, so the plant knows of any ⊥
-        before it actuates.  ``compute_anyway(engine, out, cols, enc_xi)`` is the experiment-only
-        hook (tools/unchecked.py) that computes refused products for 'detection ignored' runs."""
+        By row, ``eval_bottoms`` lists every component (i, j, θ), 1-based, of the requested
+        columns and *all* rows for which Eval returns ⊥; it goes into every part, so the plant
+        knows of any ⊥ before it actuates.  By column, each column's ξ is verified just before its
+        products (the first part waits for one column's verification, not all), and the list
+        covers the columns sent so far.  ``compute_anyway(engine, out, cols, enc_xi)`` is the
+        experiment-only hook (tools/unchecked.py) that computes refused products for 'detection
+        ignored' runs; those runs ask by row."""
+        if by_column:
+            if compute_anyway is not None:
+                raise ValueError("the experiment-only unchecked products are sent by row only")
+            yield from self._answer_by_column(rows, cols, enc_xi)
+            return
         vxi = self.verify_xi(enc_xi)
         bottoms = [
             (i + 1, j + 1, t + 1)
@@ -109,6 +118,15 @@ class ControllerEngine:
             out = {i: self.evaluate_row(i, vxi, cols)}
             forced = compute_anyway(self, out, cols, enc_xi) if (bottoms and compute_anyway is not None) else None
             yield part, part == len(rows) - 1, bottoms, out, forced
+
+    def _answer_by_column(self, rows: list[int], cols: list[int], enc_xi):
+        bottoms = []
+        for part, (j, pair) in enumerate(zip(cols, enc_xi)):
+            vx = self.verify_xi([pair])
+            bottoms = bottoms + [(i + 1, j + 1, t + 1) for i in range(self.m) for t in range(2)
+                                 if vx[0][t] is BOTTOM or self.verified_phi(i, j, t) is BOTTOM]
+            out = {i: self.evaluate_row(i, vx, [j]) for i in rows}
+            yield part, part == len(cols) - 1, bottoms, out, None
 
 # ---- the plant's side (sk_d) -----------------------------------------------------------------
 class PlantCrypto:

@@ -99,8 +99,8 @@ class ControllerClient:
                     raise OSError("controller is not reading (send buffer full)") from None
                 select.select([], [self.sock], [], 0.001)
 
-    def send_eval(self, seq: int, rows: list[int], cols: list[int], enc_xi, width: int) -> None:
-        self._send(protocol.frame(protocol.EVAL, seq, protocol.pack_eval(rows, cols, enc_xi, width)))
+    def send_eval(self, seq: int, rows: list[int], cols: list[int], enc_xi, width: int, by_column: bool = False) -> None:
+        self._send(protocol.frame(protocol.EVAL, seq, protocol.pack_eval(rows, cols, enc_xi, width, by_column)))
 
     def _fill(self, deadline: float, need: int) -> None:
         while len(self._buf) < need:

@@ -41,17 +41,17 @@ class LocalLink:
         self.connected = False
         self._parts = []
 
-    def send_eval(self, seq: int, rows, cols, enc_xi, width: int) -> None:
+    def send_eval(self, seq: int, rows, cols, enc_xi, width: int, by_column: bool = False) -> None:
         if not self.connected:
             raise ControllerUnavailable("not connected")
         # The request goes through its wire form, as it would over the socket.
-        payload = protocol.pack_eval(rows, cols, enc_xi, width)
+        payload = protocol.pack_eval(rows, cols, enc_xi, width, by_column)
         if self.request_script is not None:
             payload = self.request_script(seq, payload)
-        rows, cols, enc_xi = protocol.unpack_eval(payload, self.engine.m, self.engine.n, width)
+        rows, cols, enc_xi, by_column = protocol.unpack_eval(payload, self.engine.m, self.engine.n, width)
         self._seq = seq
         self._parts = [protocol.pack_part(part, last, bottoms, out, width)
-                       for part, last, bottoms, out, _ in self.engine.answer(rows, cols, enc_xi)]
+                       for part, last, bottoms, out, _ in self.engine.answer(rows, cols, enc_xi, by_column=by_column)]
         self._next = 0
 
     def read_part(self, seq: int, deadline: float, n: int, width: int) -> protocol.Part:

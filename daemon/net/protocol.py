@@ -1,10 +1,10 @@
-"""The wire protocol between the plant daemon and the controller process (version 2).
+"""The wire protocol between the plant daemon and the controller process (version 3).
 
 Everything is big-endian.  A connection carries frames; each frame is a 12-byte header and a payload:
 
     offset size  field
     0      2     magic  b"KS"
-    2      1     version = 2
+    2      1     version = 3
     3      1     type (below)
     4      4     seq: u32, the request's sequence number, echoed in every reply frame
     8      4     length: u32, payload bytes; a frame longer than the receiver's cap
@@ -34,20 +34,27 @@ Frame types and payloads:
     0x02 EVAL          plant → controller
          u8 k, then k row indices (0-based) in the order the plant wants them (u row first),
          u8 c, then c column indices j (0-based) of the ξ components carried,
+         u8 order: 0 = a reply part per requested row, 1 = a reply part per requested column,
          then c pairs of ciphertexts Enc(ξ̄_j^1), Enc(ξ̄_j^2), in that column order.
-         Both lists must be non-empty, without duplicates and within Φ's shape (else ERROR 1).
-         seq must be larger than every earlier EVAL's seq on this connection.
-         (The plant sends the columns it knows before sampling, x̌(t) and r(t), ahead of time,
-         and only y(t) at the sampling instant; see plant_loop.)
-    0x82 EVAL_PART     controller → plant, one per requested row, in the requested order
+         Both lists must be non-empty, without duplicates and within Φ's shape, and the order
+         0 or 1 (else ERROR 1).  seq must be larger than every earlier EVAL's seq on this
+         connection.  (The plant sends the columns it knows before sampling, x̌(t) and r(t),
+         ahead of time, by column, and only y(t) at the sampling instant, by row; see plant/loop.)
+    0x82 EVAL_PART     controller → plant, one per requested row (order 0) or column (order 1),
+         in the requested order
          u8 part, u8 last (1 on the final part), u16 e, then e entries (u8 i, u8 j, u8 θ) (1-based):
-         every component, in the request's columns and all rows, for which Eval returned ⊥
-         (repeated in each part, so the plant knows of any ⊥ before it actuates);
-         u8 r, then r rows: u8 row index, then c pairs of entries (the request's columns, in its
-         order), each u8 status + ciphertext
+         the components for which Eval returned ⊥ — order 0: in the request's columns and all
+         rows (repeated in each part, so the plant knows of any ⊥ before it actuates); order 1:
+         in all rows and the columns of this part and the parts before it;
+         u8 r, then r rows: u8 row index, then that row's pairs of entries, each u8 status +
+         ciphertext — order 0: one row, the request's c columns in its order; order 1: every
+         requested row in the requested order, each with one pair, column cols[part]
          (status 0 = valid, 1 = ⊥ from Eval, with an all-zero ciphertext; any other status is
-         malformed).  Parts count from 0 and carry one row each (row 0-based, ⊥ entries 1-based);
-         the ⊥ list covers all rows, so every part repeats it.
+         malformed).  Parts count from 0 (rows 0-based, ⊥ entries 1-based).
+         Why two orders: a row needs every column's ξ verified before its first product, a
+         column only its own two.  The y column (one column, u row first) goes by row; the
+         pre-evaluation's six columns by column, so the controller's first reply comes after
+         one column's verification instead of six, and the plant decrypts while it evaluates.
     0x83 UNCHECKED     controller → plant, EXPERIMENT ONLY, never sent by a production controller:
          u8 row, u8 e, then e entries (u8 position in the column list, u8 θ − 1, ciphertext): the
          products Eval refused for that row, computed without the checks.  Sent just before
@@ -82,27 +89,27 @@ Timeouts and queueing (the controller serves one plant at a time):
 
 Example exchange, under the test key set of tests/vectors/khe_v1.json (W = 15; the digest here is
 the bytes 00…1f, first_cycle 0, γΦ = 10^15; the EVAL (seq 9: cycle 0's y column) carries Enc(ȳ¹), Enc(ȳ²) of that file's first two Enc
-vectors for column 7 (j = 6), rows u first; the part carries row 5 with that file's first two Eval
+vectors for column 7 (j = 6), rows u first, reply by row (order 0); the part carries row 5 with that file's first two Eval
 vectors as its pair).  tests/test_vectors.py checks these bytes against the packers and parsers:
 
     HELLO (90 bytes):
-        4b530201000000000000004e000f060735643663346166636565363464313632
+        4b530301000000000000004e000f060735643663346166636565363464313632
         000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f
         0000000000000000001031303030303030303030303030303030
     HELLO_OK (90 bytes):
-        4b530281000000000000004e000f060735643663346166636565363464313632
+        4b530381000000000000004e000f060735643663346166636565363464313632
         000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f
         0000000000000000001031303030303030303030303030303030
-    EVAL (205 bytes):
-        4b53020200000009000000c1060500010203040106d30e7214c4a2c18c7df676
-        9dfdbdd85e624f1f53eb6059a07310cda0ffdeddcad527baf0d1529eb79c66b8
-        048a922bf952006cd9a32ae0c6f1399dd1c603f94a4d4a87d1d0db32cf2eab80
-        2126a69068e98dcfc9285e0a9802c8a06eeaf25061b1f41b28c2804f1221a0d8
-        12d5d9f1413b2a358321bf0d0965c4dfd99ded3a72908ffe4581d9e464f1e0df
-        b33e1266a4dd6a6bdee0984958c597f9675e72b74f2e07dae619c8433aee2eec
-        1524d7af938e1b9b0e60dbb943
+    EVAL (206 bytes):
+        4b53030200000009000000c206050001020304010600d30e7214c4a2c18c7df6
+        769dfdbdd85e624f1f53eb6059a07310cda0ffdeddcad527baf0d1529eb79c66
+        b8048a922bf952006cd9a32ae0c6f1399dd1c603f94a4d4a87d1d0db32cf2eab
+        802126a69068e98dcfc9285e0a9802c8a06eeaf25061b1f41b28c2804f1221a0
+        d812d5d9f1413b2a358321bf0d0965c4dfd99ded3a72908ffe4581d9e464f1e0
+        dfb33e1266a4dd6a6bdee0984958c597f9675e72b74f2e07dae619c8433aee2e
+        ec1524d7af938e1b9b0e60dbb943
     EVAL_PART (204 bytes):
-        4b53028200000009000000c0000000000105000475606bb5ac6a3ff5c844b8c0
+        4b53038200000009000000c0000000000105000475606bb5ac6a3ff5c844b8c0
         19e6d390b5171034deb81b452e7720f27070b3e2f83a9bf95de8b9a02cb50f7d
         b18d8cbfe7420a65ce6038de74ecc81a4256eae9de282054e3a360484db9a595
         3f5d05db632d24cedb62a874d8492a0080fb0de6163c23a3f0b5ca5ae11583e8
@@ -125,7 +132,7 @@ from khe_stage.daemon.khe.types import BOTTOM, Ciphertext
 _from_bytes = mpz.from_bytes
 
 MAGIC = b"KS"
-VERSION = 2
+VERSION = 3
 HEADER = struct.Struct(">2sBBII")
 
 HELLO, EVAL = 0x01, 0x02
@@ -300,14 +307,19 @@ class Hello:
 
 
 # ---- EVAL --------------------------------------------------------------------------------------
-def pack_eval(rows: list[int], cols: list[int], enc_xi, width: int) -> bytes:
-    """enc_xi: [(Enc(ξ̄_j^1), Enc(ξ̄_j^2))] for j in cols, in that order."""
-    head = bytes([len(rows)]) + bytes(rows) + bytes([len(cols)]) + bytes(cols)
+BY_ROW, BY_COLUMN = 0, 1  # EVAL's reply order
+
+
+def pack_eval(rows: list[int], cols: list[int], enc_xi, width: int, by_column: bool = False) -> bytes:
+    """enc_xi: [(Enc(ξ̄_j^1), Enc(ξ̄_j^2))] for j in cols, in that order; the reply comes a part
+    per row, or per column with ``by_column``."""
+    head = bytes([len(rows)]) + bytes(rows) + bytes([len(cols)]) + bytes(cols) + bytes([BY_COLUMN if by_column else BY_ROW])
     return head + b"".join(pack_ct(c, width) for pair in enc_xi for c in pair)
 
 
-def unpack_eval(payload: bytes, m: int, n: int, width: int) -> tuple[list[int], list[int], list]:
-    """(row order, columns, [(Enc(ξ̄_j^1), Enc(ξ̄_j^2)) per column]) or ProtocolError(E_MALFORMED)."""
+def unpack_eval(payload: bytes, m: int, n: int, width: int) -> tuple[list[int], list[int], list, bool]:
+    """(row order, columns, [(Enc(ξ̄_j^1), Enc(ξ̄_j^2)) per column], by_column) or
+    ProtocolError(E_MALFORMED)."""
     if not payload:
         raise ProtocolError(E_MALFORMED, "empty EVAL")
     k = payload[0]
@@ -322,16 +334,21 @@ def unpack_eval(payload: bytes, m: int, n: int, width: int) -> tuple[list[int], 
     if c == 0 or len(cols) != c or len(set(cols)) != c or any(j >= n for j in cols):
         raise ProtocolError(E_MALFORMED, f"bad column list {cols} for Φ with {n} columns")
     off += 1 + c
+    if off >= len(payload) or payload[off] not in (BY_ROW, BY_COLUMN):
+        raise ProtocolError(E_MALFORMED, "EVAL's reply order must be 0 (by row) or 1 (by column)")
+    by_column = payload[off] == BY_COLUMN
+    off += 1
     size = ct_size(width)
     if len(payload) != off + 2 * c * size:
         raise ProtocolError(E_MALFORMED, f"EVAL carries {len(payload) - off} ciphertext bytes, expected {2 * c * size}")
     enc_xi = [(unpack_ct(payload, off + (2 * q) * size, width), unpack_ct(payload, off + (2 * q + 1) * size, width)) for q in range(c)]
-    return rows, cols, enc_xi
+    return rows, cols, enc_xi, by_column
 
 
 # ---- EVAL_PART ----------------------------------------------------------------------------------
 def pack_part(part: int, last: bool, eval_bottoms, rows: dict, width: int) -> bytes:
-    """rows: {row index: [(ct or ⊥, ct or ⊥)] over the request's columns}."""
+    """rows: {row index: [(ct or ⊥, ct or ⊥)] over the part's columns} (all the request's
+    columns for a part by row; its one column cols[part] for a part by column)."""
     zero = bytes(ct_size(width))
     out = bytearray(struct.pack(">BBH", part, 1 if last else 0, len(eval_bottoms)))
     for i, j, t in eval_bottoms:
@@ -386,7 +403,8 @@ class Part:
 
 
 def unpack_part(payload: bytes, n: int, width: int) -> Part:
-    """Parse an EVAL_PART whose rows carry ``n`` pairs (the number of columns requested)."""
+    """Parse an EVAL_PART whose rows carry ``n`` pairs (the number of columns requested for a
+    reply by row, 1 for a reply by column)."""
     try:
         part, last, e = struct.unpack_from(">BBH", payload)
         off = 4

@@ -87,11 +87,13 @@ class Detection:
 class Exchange:
     """What one EVAL exchange brought back: per-row exact sums, ⊥s, timings, and its fault."""
 
-    def __init__(self, cols: list[int], k: int | None = None):
+    def __init__(self, cols: list[int], k: int | None = None, by_column: bool = False):
         self.cols = cols
         self.k = k
+        self.by_column = by_column  # the reply comes a part per column (each: all rows, one pair)
         self.fault: Fault | None = None
-        self.acc: dict = {}  # row -> exact Σ (ζ/3)_L z, or None if any product failed
+        self.cells: set = set()  # (row, column) pairs received so far
+        self.acc: dict = {}  # row -> exact Σ (ζ/3)_L z over the cells received, or None if any product failed
         self.rows: dict = {}  # row -> [(ct or ⊥, ct or ⊥)] (kept for the unchecked experiment path)
         self.plains: dict = {}  # (row, j, θ) -> decrypted product (for the consistency check)
         self.bottoms: set = set()  # {Component}: Eval's reports and Dec's own findings
@@ -100,15 +102,40 @@ class Exchange:
         self.xi_plain = None
         self.enc_ms = self.wait_ms = self.dec_ms = 0.0
 
+    def part_columns(self, part: protocol.Part) -> list[int]:
+        """The columns a part carries: all of the request's (by row), or cols[part] (by column)."""
+        if not self.by_column:
+            return self.cols
+        if not 0 <= part.part < len(self.cols):
+            raise protocol.ProtocolError(protocol.E_MALFORMED, f"part {part.part} of a request for {len(self.cols)} columns")
+        return [self.cols[part.part]]
+
+    def check_new(self, part: protocol.Part, cols: list[int]) -> None:
+        """A cell (row, column) may arrive once per exchange: a part repeated within it (replayed,
+        or relabelled onto another) would be added twice into a sum of valid products."""
+        cells = {(i, j) for i in part.rows for j in cols}
+        if cells & self.cells:
+            raise protocol.ProtocolError(protocol.E_MALFORMED, f"part {part.part} repeats products already received")
+        self.cells |= cells
+
+    def row_complete(self, i: int) -> bool:
+        return all((i, j) in self.cells for j in self.cols)
+
     def absorb(self, part: protocol.Part, res: DecPlusResult) -> set:
-        """Take in one reply part and its Dec+; return the components it newly found ⊥."""
+        """Take in one reply part and its Dec+; return the components it newly found ⊥.  Partial
+        sums over column subsets add exactly (a row's sum by column is the sum by row)."""
         before = set(self.bottoms)
         self.bottoms.update(Component(i, j, t, "eval") for i, j, t in part.eval_bottoms)
         evals = {(c.i, c.j, c.theta) for c in self.bottoms if c.where == "eval"}
         self.bottoms.update(Component(i, j, t, w) for i, j, t, w in res.bottoms if w != "eval" and (i, j, t) not in evals)
         self.forced.update(part.computed_anyway)
-        self.rows.update(part.rows)
-        self.acc.update(res.acc)
+        for i, pairs in part.rows.items():
+            self.rows[i] = self.rows.get(i, []) + list(pairs)
+        for i, v in res.acc.items():
+            if i not in self.acc:
+                self.acc[i] = v
+            elif self.acc[i] is not None:
+                self.acc[i] = None if v is None else self.acc[i] + v
         self.plains.update(res.plains)
         return self.bottoms - before
 
@@ -251,39 +278,43 @@ class PlantLoop:
 
     # ---- one exchange ---------------------------------------------------------------------------
     def _exchange(self, seq: int, cols: list, values, first_deadline: float, last_deadline: float, phase_of,
-                  on_part=None, after_send=None) -> Exchange:
+                  on_part=None, after_send=None, by_column: bool = False) -> Exchange:
         """One EVAL for the given columns: Enc, send, then every part as it comes, Dec+.
 
         ``on_part(ex, part)`` runs after each part is decrypted (the y column checks and actuates
         there); ``phase_of(ex)`` names the phase a link fault falls in.  A link fault ends the
-        exchange and is left in ``ex.fault`` (a missed reply is known at its deadline)."""
-        ex = Exchange(cols)
+        exchange and is left in ``ex.fault`` (a missed reply is known at its deadline).  With
+        ``by_column`` the reply comes a part per column (protocol: EVAL's order)."""
+        ex = Exchange(cols, by_column=by_column)
         t0 = self.now()
         ex.enc_xi = self.crypto.encrypt_xi(values)
         ex.xi_plain = self.crypto.last_plain
         ex.enc_ms = 1e3 * (self.now() - t0)
         deadline = first_deadline
         try:
-            self.link.send_eval(seq, self.rows_order, cols, ex.enc_xi, self.width)
+            self.link.send_eval(seq, self.rows_order, cols, ex.enc_xi, self.width, by_column)
             if after_send is not None:
                 after_send()  # own work that overlaps the controller's
             while True:
                 t1 = self.now()
-                part = self.link.read_part(seq, deadline, len(cols), self.width)
+                part = self.link.read_part(seq, deadline, 1 if by_column else len(cols), self.width)
                 t2 = self.now()
                 ex.wait_ms += 1e3 * (t2 - t1)
-                res = self.crypto.dec_plus(part.rows, cols)
+                part_cols = ex.part_columns(part)
+                ex.check_new(part, part_cols)
+                res = self.crypto.dec_plus(part.rows, part_cols)
                 ex.dec_ms += 1e3 * (self.now() - t2)
                 new_bottoms = ex.absorb(part, res)
                 if on_part is not None:
                     on_part(ex, part, new_bottoms)
-                if self.u_row in ex.acc:
+                if ex.row_complete(self.u_row):
                     deadline = last_deadline
-                if part.last or len(ex.acc) == self.m:
+                if part.last or len(ex.cells) == self.m * len(cols):
                     break
-            missing = [i for i in self.rows_order if i not in ex.acc]
+            missing = [i for i in self.rows_order if not ex.row_complete(i)]
             if missing:
-                ex.fault = Fault(FaultKind.REFUSED, phase_of(ex), detail=f"reply ended without rows {missing}", known_at=self.now())
+                what = f"rows {missing}" if not by_column else f"columns {[j for j in cols if any((i, j) not in ex.cells for i in self.rows_order)]}"
+                ex.fault = Fault(FaultKind.REFUSED, phase_of(ex), detail=f"reply ended without {what}", known_at=self.now())
         except ReplyTimeout:
             ex.fault = Fault(FaultKind.TIMEOUT, phase_of(ex), detail=f"no reply by {1e3 * (deadline - t0):.2f} ms", known_at=deadline)
         except ControllerUnavailable as exc:
@@ -464,8 +495,11 @@ class PlantLoop:
         values = list(self.x_check) + [self.reference(k * self.Ts)]
         deadline = t_sched + PRE_DEADLINE_FRACTION * self.Ts
         # The next period's Enc randomizers are prepared while the controller evaluates.
+        # By column: the controller's first part then waits for one column's verification, not
+        # six, and the plant decrypts each part while the next is evaluated.  The experiment-only
+        # 'detection ignored' runs keep rows (their unchecked products are sent by row).
         ex = self._exchange(protocol.seq_of(k, False, self.first_cycle) if seq is None else seq, cols, values, deadline, deadline,
-                            lambda ex: Phase.PRE, after_send=self.crypto.refill)
+                            lambda ex: Phase.PRE, after_send=self.crypto.refill, by_column=not self.detection.ignores)
         ex.k = k
         if ex.fault is None:
             faults = self._check_rows(ex, self.rows_order, set(ex.bottoms), Phase.PRE)
