@@ -29,7 +29,7 @@ def test_bench_reports_the_floor_and_the_kernel():
 
     r = json.loads(run("--bits", "64", "--trials", "3", "--reference-trials", "1", "--json").stdout)
     assert r["kernel"] == kernel.name() and r["exp_us"] > 0
-    # one limb at 64 bits: the general Montgomery product (the MULX one is for 4-limb keys)
+    # one limb at 64 bits: the general Montgomery product (the MULX ones are for 2 to 4 limbs)
     assert r["arith"] == ("mpn" if kernel.compiled_available() and not kernel.FORCED_PURE else "gmpy2")
     assert r["floor_exps"] == {"plant": 4 * 84 + 7 * 14, "controller": 5 * 14 + 7 * 84}
     for side in ("plant", "controller"):
@@ -84,3 +84,18 @@ def test_bench_link_reports_unix_and_tcp_side_by_side(tmp_path):
         for key in ("u_row_ms", "all_parts_ms"):
             assert 0 < out[name][key]["p50"] <= out[name][key]["p99"]
     assert out["ratio_tcp_over_unix"]["all_parts_ms"] > 0
+
+
+def test_bench_kernel_compares_the_two_products_where_both_apply():
+    from khe_stage.daemon.khe import kernel
+
+    if not kernel.compiled_available():
+        pytest.skip(kernel.name())
+    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "bench-kernel", "--bits", "64,200", "--batches", "3", "--json"],
+                       capture_output=True, text=True, check=True)
+    rows = {row["bits"]: row for row in json.loads(r.stdout)}
+    assert rows[64]["products"] == ["mpn"]  # one limb: only the general path
+    assert rows[200]["products"] == (["mpn", "mulx"] if kernel._kernel.MULX else ["mpn"])
+    for row in rows.values():
+        assert set(row["us_per_item"]) == {"dec_12", "verify_12", "eval_online_1", "randomizers_12"}
+        assert all(v > 0 for t in row["us_per_item"].values() for v in t.values())

@@ -273,15 +273,20 @@ def test_the_mulx_product_runs_wherever_the_cpu_has_it():
     if not kernel._kernel.MULX:
         with pytest.raises(ValueError, match="BMI2 and ADX"):
             kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="mulx")
+    else:
+        assert kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8).arith == "mulx"
 
 
 @pytest.fixture(scope="module")
 def four_limb_groups():
-    """Both Montgomery products on 4-limb moduli at the edges of that size, where the carries of
-    t < 2p differ: just above 2^192, the 200-bit keys', and just below 2^255 and 2^256."""
+    """Both Montgomery products on moduli of 2, 3 and 4 limbs (the MULX product's widths), each at
+    the edges of its size, where the carries of t < 2p differ: just above 2^(64(n−1)), the keys'
+    own lengths (120, 160, 200 bits), and just below 2^(64n − 1) and 2^(64n)."""
     import gmpy2
 
-    moduli = [int(gmpy2.next_prime(2**192)), T.gen(200)[0].p, int(gmpy2.prev_prime(2**255)), int(gmpy2.prev_prime(2**256))]
+    moduli = [int(gmpy2.next_prime(2**64)), T.gen(120)[0].p, int(gmpy2.prev_prime(2**127)), int(gmpy2.prev_prime(2**128)),
+              int(gmpy2.next_prime(2**128)), T.gen(160)[0].p, int(gmpy2.prev_prime(2**191)), int(gmpy2.prev_prime(2**192)),
+              int(gmpy2.next_prime(2**192)), T.gen(200)[0].p, int(gmpy2.prev_prime(2**255)), int(gmpy2.prev_prime(2**256))]
     out = []
     for p in moduli:
         bases = [pow(3 + k, 2, p) for k in range(6)]  # squares: in G for any odd prime p
@@ -294,14 +299,16 @@ def four_limb_groups():
 def test_four_limb_groups_use_the_product_asked_for(four_limb_groups):
     for _p, _bases, groups in four_limb_groups:
         assert {a: g.arith for a, g in groups.items()} == {a: a for a in groups}
-    small = kernel._kernel.Group(T.gen(120)[0].p, None, GAMMA_DOMAIN, F_DOMAIN, 8)
-    assert small.arith == "mpn"  # two limbs: the general path
+    for p in (T.gen(64)[0].p, 2**257 - 93):  # one limb, five limbs: the general path only
+        assert kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8).arith == "mpn"
+        with pytest.raises(ValueError, match="2 to 4 limbs"):
+            kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="mulx")
 
 
 @needs_kernel
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=160, deadline=None)
 @given(data=st.data())
-def test_every_4_limb_operation_equals_pow_with_either_product(four_limb_groups, data):
+def test_every_operation_at_2_to_4_limbs_equals_pow_with_either_product(four_limb_groups, data):
     # Fixed-base powers (randomizers, Enc), the shared chain (Dec), the two chains of verify and
     # the windowed power of Eval, each against Python's pow, on both Montgomery products.
     p, bases, groups = data.draw(st.sampled_from(four_limb_groups))

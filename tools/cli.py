@@ -21,6 +21,7 @@ COMMANDS = {
     "config-reference": ("keys_cmd", "add_config_reference_arguments", "config_reference", "print every config key with its unit and default (Markdown)"),
     "analyze": ("analyze", "add_arguments", "main", "closed-loop analysis of a configured controller"),
     "bench": ("bench", "add_arguments", "main", "time Enc / Eval / Dec+ for the paper's Φ (textbook vs optimized)"),
+    "bench-kernel": ("bench_kernel", "add_arguments", "main", "the compiled kernel's mpn and MULX Montgomery products, side by side"),
     "bench-metrics": ("bench_metrics", "add_arguments", "main", "cost of the metric updates on the loop's thread, with and without a scraper"),
     "bench-wakeup": ("bench_wakeup", "add_arguments", "main", "how late this machine wakes a blocked vs a spinning process (choice of realtime.wait)"),
     "bench-can": ("bench_can", "add_arguments", "main", "SYNC → TPDO round trip: the CAN driver's direct receive path vs canopen's notifier"),

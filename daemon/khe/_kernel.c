@@ -139,7 +139,7 @@ typedef struct {
     mp_size_t n;     /* limbs of p */
     mp_limb_t *p;    /* p, n limbs */
     mp_limb_t pinv;  /* −p^(−1) mod 2^GMP_NUMB_BITS */
-    int mulx4;       /* n = 4 and the CPU has BMI2 and ADX: mont_mul4_mulx instead of mpn calls */
+    int mulx;        /* n is 2, 3 or 4 and the CPU has BMI2 and ADX: mont_mul_mulx instead of mpn calls */
 } Mont;
 
 static mp_limb_t neg_inverse(mp_limb_t p0) {
@@ -161,14 +161,15 @@ static void mont_redc(const Mont *m, mp_limb_t *r, mp_limb_t *t) {
     else mpn_copyi(r, t + n, n);
 }
 
-/* ---- 4-limb Montgomery product with MULX/ADX (keys of 193 to 256 bits) ---------------------
- * At four limbs the general path above is call-bound: mpn_mul_n, then four mpn_addmul_1 and
- * mpn_add_1, each a library call on 4 limbs.  Here the whole CIOS product (Koç et al.: one limb of b
+/* ---- Montgomery products with MULX/ADX at 2, 3 and 4 limbs (keys of 65 to 256 bits) ----------
+ * At a few limbs the general path above is call-bound: mpn_mul_n, then n mpn_addmul_1 and
+ * mpn_add_1, each a library call on n limbs.  Here the whole CIOS product (Koç et al.: one limb of b
  * at a time, multiplied in and reduced at once, t < 2p throughout) is straight-line code in
- * registers, with MULX and the two carry chains of ADCX/ADOX.  Measured beside the mpn path
- * (dependent chains, interleaved, median of 301 blocks): 1.7× faster per product and 1.56× per
- * square at 200 bits.  Used only where the CPU has both instructions (CPUID leaf 7) and only for
- * n = 4; `Group(arith="mpn")` forces the general path, so that tests can prove both equal. */
+ * registers, with MULX and the two carry chains of ADCX/ADOX, one function per width.  Measured
+ * beside the mpn path (dependent chains, interleaved, median of 301 blocks): 1.7× faster per
+ * product and 1.56× per square at 200 bits; per operation `khe-stage bench-kernel`.  Used only
+ * where the CPU has both instructions (CPUID leaf 7); `Group(arith="mpn")` forces the general
+ * path, so that tests can prove both equal. */
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__)) && GMP_NUMB_BITS == 64 && GMP_NAIL_BITS == 0
 #define KHE_MULX 1
 #include <cpuid.h>
@@ -220,6 +221,79 @@ static void mont_mul4_mulx(const Mont *m, mp_limb_t *r, const mp_limb_t *a, cons
     else { r[0] = d0; r[1] = d1; r[2] = d2; r[3] = d3; }
 }
 #undef CIOS_STEP
+
+/* The same CIOS product at three limbs (129–192-bit keys): t in t0..t3, t < 2p < 2^193 */
+#define CIOS_STEP3(bi)                                                                             \
+    do {                                                                                           \
+        u64 h0, h1, h2, l0, l1, l2, mq, t4;                                                        \
+        unsigned char c1, c2;                                                                      \
+        l0 = _mulx_u64(a0, (bi), &h0); l1 = _mulx_u64(a1, (bi), &h1); l2 = _mulx_u64(a2, (bi), &h2); \
+        c1 = _addcarryx_u64(0, t0, l0, &t0); c1 = _addcarryx_u64(c1, t1, l1, &t1);                 \
+        c1 = _addcarryx_u64(c1, t2, l2, &t2); c1 = _addcarryx_u64(c1, t3, 0, &t3); t4 = c1;        \
+        c2 = _addcarryx_u64(0, t1, h0, &t1); c2 = _addcarryx_u64(c2, t2, h1, &t2);                 \
+        c2 = _addcarryx_u64(c2, t3, h2, &t3); t4 += c2;                                            \
+        mq = t0 * pinv;                                                                            \
+        l0 = _mulx_u64(mq, p0, &h0); l1 = _mulx_u64(mq, p1, &h1); l2 = _mulx_u64(mq, p2, &h2);     \
+        c1 = _addcarryx_u64(0, t0, l0, &t0); c1 = _addcarryx_u64(c1, t1, l1, &t1);                 \
+        c1 = _addcarryx_u64(c1, t2, l2, &t2); c1 = _addcarryx_u64(c1, t3, 0, &t3); t4 += c1;       \
+        c2 = _addcarryx_u64(0, t1, h0, &t1); c2 = _addcarryx_u64(c2, t2, h1, &t2);                 \
+        c2 = _addcarryx_u64(c2, t3, h2, &t3); t4 += c2;                                            \
+        t0 = t1; t1 = t2; t2 = t3; t3 = t4;                                                        \
+    } while (0)
+
+__attribute__((target("bmi2,adx")))
+static void mont_mul3_mulx(const Mont *m, mp_limb_t *r, const mp_limb_t *a, const mp_limb_t *b) {
+    const u64 a0 = a[0], a1 = a[1], a2 = a[2], b0 = b[0], b1 = b[1], b2 = b[2];
+    const u64 p0 = m->p[0], p1 = m->p[1], p2 = m->p[2], pinv = m->pinv;
+    u64 t0 = 0, t1 = 0, t2 = 0, t3 = 0;
+    CIOS_STEP3(b0); CIOS_STEP3(b1); CIOS_STEP3(b2);
+    u64 d0, d1, d2, d3;
+    unsigned char bw = _subborrow_u64(0, t0, p0, &d0);
+    bw = _subborrow_u64(bw, t1, p1, &d1); bw = _subborrow_u64(bw, t2, p2, &d2); bw = _subborrow_u64(bw, t3, 0, &d3);
+    (void)d3;
+    if (bw) { r[0] = t0; r[1] = t1; r[2] = t2; }
+    else { r[0] = d0; r[1] = d1; r[2] = d2; }
+}
+#undef CIOS_STEP3
+
+/* ... and at two limbs (65–128-bit keys, the paper's 120): t in t0..t2, t < 2p < 2^129 */
+#define CIOS_STEP2(bi)                                                                             \
+    do {                                                                                           \
+        u64 h0, h1, l0, l1, mq, t3;                                                                \
+        unsigned char c1, c2;                                                                      \
+        l0 = _mulx_u64(a0, (bi), &h0); l1 = _mulx_u64(a1, (bi), &h1);                              \
+        c1 = _addcarryx_u64(0, t0, l0, &t0); c1 = _addcarryx_u64(c1, t1, l1, &t1);                 \
+        c1 = _addcarryx_u64(c1, t2, 0, &t2); t3 = c1;                                              \
+        c2 = _addcarryx_u64(0, t1, h0, &t1); c2 = _addcarryx_u64(c2, t2, h1, &t2); t3 += c2;       \
+        mq = t0 * pinv;                                                                            \
+        l0 = _mulx_u64(mq, p0, &h0); l1 = _mulx_u64(mq, p1, &h1);                                  \
+        c1 = _addcarryx_u64(0, t0, l0, &t0); c1 = _addcarryx_u64(c1, t1, l1, &t1);                 \
+        c1 = _addcarryx_u64(c1, t2, 0, &t2); t3 += c1;                                             \
+        c2 = _addcarryx_u64(0, t1, h0, &t1); c2 = _addcarryx_u64(c2, t2, h1, &t2); t3 += c2;       \
+        t0 = t1; t1 = t2; t2 = t3;                                                                 \
+    } while (0)
+
+__attribute__((target("bmi2,adx")))
+static void mont_mul2_mulx(const Mont *m, mp_limb_t *r, const mp_limb_t *a, const mp_limb_t *b) {
+    const u64 a0 = a[0], a1 = a[1], b0 = b[0], b1 = b[1];
+    const u64 p0 = m->p[0], p1 = m->p[1], pinv = m->pinv;
+    u64 t0 = 0, t1 = 0, t2 = 0;
+    CIOS_STEP2(b0); CIOS_STEP2(b1);
+    u64 d0, d1, d2;
+    unsigned char bw = _subborrow_u64(0, t0, p0, &d0);
+    bw = _subborrow_u64(bw, t1, p1, &d1); bw = _subborrow_u64(bw, t2, 0, &d2);
+    (void)d2;
+    if (bw) { r[0] = t0; r[1] = t1; }
+    else { r[0] = d0; r[1] = d1; }
+}
+#undef CIOS_STEP2
+
+/* the MULX product of m's width (m->mulx set: n is 2, 3 or 4) */
+static void mont_mul_mulx(const Mont *m, mp_limb_t *r, const mp_limb_t *a, const mp_limb_t *b) {
+    if (m->n == 4) mont_mul4_mulx(m, r, a, b);
+    else if (m->n == 3) mont_mul3_mulx(m, r, a, b);
+    else mont_mul2_mulx(m, r, a, b);
+}
 #else
 #define KHE_MULX 0
 static int cpu_has_mulx_adx(void) { return 0; }
@@ -228,7 +302,7 @@ static int cpu_has_mulx_adx(void) { return 0; }
 /* r = a·b·R^(−1) mod p for a, b < p (r may alias a or b); t: scratch of 2n + 1 limbs. */
 static void mont_mul(const Mont *m, mp_limb_t *r, const mp_limb_t *a, const mp_limb_t *b, mp_limb_t *t) {
 #if KHE_MULX
-    if (m->mulx4) { mont_mul4_mulx(m, r, a, b); return; }
+    if (m->mulx) { mont_mul_mulx(m, r, a, b); return; }
 #endif
     mpn_mul_n(t, a, b, m->n);
     mont_redc(m, r, t);
@@ -344,7 +418,7 @@ static void fixed_base_pow(Group *g, Scratch *s, const FixedBase *f, mpz_t out, 
  * limbs with MULX the general product is faster still than mpn_sqr plus REDC. */
 static void mont_sqr(const Mont *m, mp_limb_t *r, const mp_limb_t *a, mp_limb_t *t) {
 #if KHE_MULX
-    if (m->mulx4) { mont_mul4_mulx(m, r, a, a); return; }
+    if (m->mulx) { mont_mul_mulx(m, r, a, a); return; }
 #endif
     mpn_sqr(t, a, m->n);
     mont_redc(m, r, t);
@@ -430,27 +504,28 @@ static void shared_base_pow(Group *g, SharedBase *sb, mpz_t out, const mpz_t bas
 }
 
 /* out = x^e mod p (0 < x < p, e ≥ 0), one base, one exponent (Eval's and verify's T1^δ).  With the
- * MULX product: a fixed-window (w = 4) Montgomery power, about 14 + |e| + |e|/4 products; elsewhere
- * mpz_powm, which beats the general mont_mul path at one exponent. */
+ * 4-limb MULX product: a fixed-window (w = 4) Montgomery power, about 14 + |e| + |e|/4 products;
+ * elsewhere mpz_powm, which beat it at one exponent at 2 and 3 limbs (`khe-stage bench-kernel`:
+ * 0.95× and 0.87× at 120 and 160 bits) and beats the general mont_mul path everywhere. */
 static void pow_var(Group *g, mpz_t out, const mpz_t x, const mpz_t e) {
 #if KHE_MULX
     const Mont *m = &g->mont;
-    if (m->mulx4 && mpz_sgn(e) >= 0) {
+    if (m->mulx && m->n == 4 && mpz_sgn(e) >= 0) { /* at 2 and 3 limbs mpz_powm was faster (bench-kernel) */
         mp_limb_t tbl[15][4], acc[4], one[4] = {1, 0, 0, 0};
         size_t bits = mpz_sizeinbase(e, 2);
         if (mpz_sgn(e) == 0) { mpz_set_ui(out, 1); return; }
         mont_from_mpz(m, tbl[0], x, g->p, 1);
-        for (int d = 1; d < 15; d++) mont_mul4_mulx(m, tbl[d], tbl[d - 1], tbl[0]);
+        for (int d = 1; d < 15; d++) mont_mul_mulx(m, tbl[d], tbl[d - 1], tbl[0]);
         size_t j = (bits + 3) / 4;  /* digits; the top one is non-zero */
         mp_limb_t d = digit_at(e, 4 * (j - 1), 4);
         memcpy(acc, tbl[d - 1], sizeof acc);
         while (j-- > 1) {
-            for (int k = 0; k < 4; k++) mont_mul4_mulx(m, acc, acc, acc);
+            for (int k = 0; k < 4; k++) mont_mul_mulx(m, acc, acc, acc);
             d = digit_at(e, 4 * (j - 1), 4);
-            if (d) mont_mul4_mulx(m, acc, acc, tbl[d - 1]);
+            if (d) mont_mul_mulx(m, acc, acc, tbl[d - 1]);
         }
-        mont_mul4_mulx(m, acc, acc, one); /* out of Montgomery form */
-        mpz_import(out, 4, -1, sizeof(mp_limb_t), 0, 0, acc);
+        mont_mul_mulx(m, acc, acc, one); /* out of Montgomery form */
+        mpz_import(out, (size_t)m->n, -1, sizeof(mp_limb_t), 0, 0, acc);
         return;
     }
 #endif
@@ -615,10 +690,10 @@ static int Group_init(Group *g, PyObject *args, PyObject *kw) {
     memcpy(g->mont.p, mpz_limbs_read(g->p), sizeof(mp_limb_t) * g->mont.n);
     g->mont.pinv = neg_inverse(g->mont.p[0]);
     /* the MULX product where it applies, unless the general path is asked for */
-    g->mont.mulx4 = KHE_MULX && g->mont.n == 4 && cpu_has_mulx_adx() && strcmp(arith, "mpn") != 0;
-    if (!strcmp(arith, "mulx") && !g->mont.mulx4) {
+    g->mont.mulx = KHE_MULX && g->mont.n >= 2 && g->mont.n <= 4 && cpu_has_mulx_adx() && strcmp(arith, "mpn") != 0;
+    if (!strcmp(arith, "mulx") && !g->mont.mulx) {
         PyMem_Free(buf);
-        PyErr_SetString(PyExc_ValueError, "arith='mulx' needs a 4-limb p (193 to 256 bits) and a CPU with BMI2 and ADX");
+        PyErr_SetString(PyExc_ValueError, "arith='mulx' needs a p of 2 to 4 limbs (65 to 256 bits) and a CPU with BMI2 and ADX");
         goto done;
     }
     g->gamma_len = (size_t)gd.len; g->f_len = (size_t)fd.len;
@@ -762,7 +837,7 @@ static PyObject *Group_verify(Group *g, PyObject *args) {
     for (Py_ssize_t i = 0; i < b.n; i++) {
         mpz_t *x = b.x + 4 * i;
         if (!b.ok[i] || !in_group(g, x[0]) || !in_group(g, x[1]) || !in_group(g, x[2]) || !in_group(g, x[3])) continue;
-        if (g->mont.mulx4) { /* x0^k̃00, x0^k̃10 over x0's chain; x1^k̃01, x1^k̃11 over x1's */
+        if (g->mont.mulx) { /* x0^k̃00, x0^k̃10 over x0's chain; x1^k̃01, x1^k̃11 over x1's */
             shared_base_set(g, &sb, x[0]);
             shared_base_pow(g, &sb, t[2 * i], x[0], kt[0]);
             shared_base_pow(g, &sb, t[2 * i + 1], x[0], kt[2]);
@@ -979,7 +1054,7 @@ static PyObject *kernel_sha256(PyObject *self, PyObject *arg) {
 }
 
 static PyObject *Group_get_width(Group *g, void *closure) { return PyLong_FromSize_t(g->width); }
-static PyObject *Group_get_arith(Group *g, void *closure) { return PyUnicode_FromString(g->mont.mulx4 ? "mulx" : "mpn"); }
+static PyObject *Group_get_arith(Group *g, void *closure) { return PyUnicode_FromString(g->mont.mulx ? "mulx" : "mpn"); }
 
 static PyMethodDef Group_methods[] = {
     {"randomizers", (PyCFunction)Group_randomizers, METH_O, "randomizers(omegas) -> [(g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω, s̃1^ω)]"},
@@ -995,7 +1070,7 @@ static PyMethodDef Group_methods[] = {
 
 static PyGetSetDef Group_getset[] = {
     {"width", (getter)Group_get_width, NULL, "bytes per group element", NULL},
-    {"arith", (getter)Group_get_arith, NULL, "the Montgomery product in use: 'mulx' (4 limbs, BMI2+ADX) or 'mpn'", NULL},
+    {"arith", (getter)Group_get_arith, NULL, "the Montgomery product in use: 'mulx' (2 to 4 limbs, BMI2+ADX) or 'mpn'", NULL},
     {NULL}};
 
 static PyTypeObject GroupType = {
@@ -1021,6 +1096,6 @@ PyMODINIT_FUNC PyInit__kernel(void) {
     Py_INCREF(&GroupType);
     if (PyModule_AddObject(m, "Group", (PyObject *)&GroupType) < 0) { Py_DECREF(&GroupType); Py_DECREF(m); return NULL; }
     PyModule_AddStringConstant(m, "GMP_VERSION", gmp_version);
-    PyModule_AddIntConstant(m, "MULX", KHE_MULX && cpu_has_mulx_adx()); /* the 4-limb MULX product can run here */
+    PyModule_AddIntConstant(m, "MULX", KHE_MULX && cpu_has_mulx_adx()); /* the MULX products can run here */
     return m;
 }

@@ -14,8 +14,9 @@ equality test on both against the textbook oracle).  Two things differ in *how*:
   carry another GMP, and the two never share a number).
 
 Set ``KHE_STAGE_KERNEL=gmpy2`` to run the pure path on a machine that has the compiled one, and
-``KHE_STAGE_ARITH=mpn`` to keep the compiled kernel but give up its 4-limb MULX product (keys of
-193–256 bits on x86-64 CPUs with BMI2 and ADX) for GMP's general mpn calls, e.g. to compare the two.
+``KHE_STAGE_ARITH=mpn`` to keep the compiled kernel but give up its MULX products (keys of 65–256
+bits, two to four limbs, on x86-64 CPUs with BMI2 and ADX) for GMP's general mpn calls, e.g. to
+compare the two (`khe-stage bench-kernel` does that side by side).
 """
 from __future__ import annotations
 
@@ -55,7 +56,7 @@ def name(pure: bool | None = None) -> str:
         return "gmpy2 (KHE_STAGE_KERNEL=gmpy2)"
     if ARITH == "mpn":
         return f"c-gmp {_kernel.GMP_VERSION} (KHE_STAGE_ARITH=mpn)"
-    return f"c-gmp {_kernel.GMP_VERSION}" + (" (MULX product at 193–256 bits)" if _kernel.MULX else "")
+    return f"c-gmp {_kernel.GMP_VERSION}" + (" (MULX products at 65–256 bits)" if _kernel.MULX else "")
 
 
 def make(pk: PublicKey, skh: HomomorphicKey | None = None, skd: DecryptionKey | None = None, pure: bool | None = None):

@@ -1,0 +1,81 @@
+"""`khe-stage bench-kernel`: the compiled kernel's two Montgomery products, side by side.
+
+One key set per length, two kernel groups on it — the general `mpn` path and the MULX product
+(where it applies: keys of 65–256 bits, two to four limbs, on an x86-64 CPU with BMI2 and ADX) — and the same
+inputs for both: Dec of a 12-ciphertext reply part, verification of 12, the online half of one
+Eval, and 12 randomizers.  Batches alternate between the two products; the medians per item and
+their ratio are printed.  Both must give the same results, or the command fails.
+"""
+from __future__ import annotations
+
+import json
+import secrets
+import statistics
+import time
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--bits", default="200", help="key lengths, comma-separated (default 200)")
+    p.add_argument("--batches", type=int, default=300, help="batches per operation and product")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def _operations(pk, skd, skh):
+    from khe_stage.daemon.khe import kernel
+    from khe_stage.daemon.khe.types import F_DOMAIN, GAMMA_DOMAIN
+
+    k = kernel.KernelKHE(pk, skd=skd)
+    bases = [pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1]
+    groups = {}
+    for a in ("mpn", "mulx"):
+        try:
+            groups[a] = kernel._kernel.Group(pk.p, bases, GAMMA_DOMAIN, F_DOMAIN, kernel.WINDOW_BITS, arith=a)
+        except ValueError:
+            pass  # not 2 to 4 limbs, or no MULX here
+    cts = [k.enc(pow(pk.g0, 7 + i, pk.p), r) for i, r in enumerate(k.randomizers(12))]
+    cts = [tuple(int(v) for v in c[:4]) + (c[4],) for c in cts]
+    ver = k.verify_many(cts)
+    ev = [int(v) for v in (*cts[0][:4], ver[0].t0, ver[0].t1, *cts[1][:4], ver[1].t0, ver[1].t1)]
+    ws = [secrets.randbelow(pk.q) for _ in range(12)]
+    ops = {
+        "dec_12": (12, lambda g: g.dec_dh(cts, *k._dec_exponents)),
+        "verify_12": (12, lambda g: g.verify(cts, *k._kt_int)),
+        "eval_online_1": (1, lambda g: g.eval(*ev)),
+        "randomizers_12": (12, lambda g: g.randomizers(ws)),
+    }
+    return groups, ops
+
+
+def main(args) -> int:
+    from khe_stage.daemon.khe import kernel
+    from khe_stage.daemon.khe import textbook
+
+    if not kernel.compiled_available():
+        print(f"bench-kernel: {kernel.name()}")
+        return 1
+    out = []
+    for bits in (int(b) for b in str(args.bits).split(",")):
+        pk, skd, skh = textbook.gen(bits)
+        groups, ops = _operations(pk, skd, skh)
+        row = {"bits": bits, "products": sorted(groups), "us_per_item": {}}
+        for name, (n, f) in ops.items():
+            results = {a: f(g) for a, g in groups.items()}
+            if len({json.dumps(r, default=lambda o: o.hex() if isinstance(o, bytes) else str(o)) for r in results.values()}) != 1:
+                raise AssertionError(f"the two products disagree on {name} at {bits} bits")
+            times = {a: [] for a in groups}
+            for b in range(args.batches):
+                for a in (sorted(groups) if b % 2 else sorted(groups, reverse=True)):
+                    t = time.perf_counter()
+                    f(groups[a])
+                    times[a].append(time.perf_counter() - t)
+            row["us_per_item"][name] = {a: 1e6 * statistics.median(v) / n for a, v in times.items()}
+        out.append(row)
+    if args.json:
+        print(json.dumps(out, indent=1))
+        return 0
+    print(f"kernel: {kernel.name()}; medians of {args.batches} alternating batches, µs per item")
+    for row in out:
+        for name, t in row["us_per_item"].items():
+            ratio = f"  mpn / mulx {t['mpn'] / t['mulx']:.2f}×" if "mulx" in t else "  (no MULX product at this length)"
+            print(f"{row['bits']:4d} bits  {name:15s} " + "  ".join(f"{a} {v:7.1f}" for a, v in sorted(t.items())) + ratio)
+    return 0
