@@ -286,6 +286,11 @@ class SimulatedDrive:
         nxt = TRANSITIONS.get((self.state, command), self.state)
         if nxt is S.QUICK_STOP_ACTIVE and self.value(0x605A) in (0, 1, 2, 3, 4):
             nxt = S.SWITCH_ON_DISABLED
+        if nxt is not S.OPERATION_ENABLED:
+            # torque off before the new state can be seen, as a drive's power stage goes off
+            # before its statusword says so
+            self.stage.advance_to(self.clock())
+            self.stage.set_current(0.0)
         self.state = nxt
         self._publish()
 

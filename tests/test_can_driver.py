@@ -230,7 +230,8 @@ def test_the_drive_stops_by_itself_when_the_loop_stalls_with_a_current_standing(
     cycles(drv, 3, 0.6)
     assert node.stage.current == pytest.approx(0.6)
     t0 = time.monotonic()  # no call: past loop_stall_s (50 ms) the heartbeat stops; 100 ms later the drive acts
-    assert eventually(lambda: node.state.name == "SWITCH_ON_DISABLED", 2.0) and node.stage.current == 0.0  # 0x6007 = 2
+    # 0x6007 = 2: disable voltage, torque off (read together: the drive's own thread acts)
+    assert eventually(lambda: node.state.name == "SWITCH_ON_DISABLED" and node.stage.current == 0.0, 2.0)
     assert time.monotonic() - t0 >= 0.1  # not before the consumer time ran out
     seen = cycles(drv, 3, 0.6)
     assert any("left operation enabled" in f.what for f in seen[-1])
