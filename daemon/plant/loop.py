@@ -13,8 +13,9 @@ at t_k = t_0 + k T_s (absolute deadline on the loop's clock), is five stages:
                  driver's current limit, written to the DA          ← sensor-to-actuator ends here
     update       the state rows, by t_k + state_deadline_s: x̌(t+1) = Dcd(pre + new), with
                  anti-windup when ǔ was saturated
-    prepare      the pre-evaluation for cycle k+1 (Enc of [x̌(t+1); r(t+1)], EVAL, Dec+ into
-                 exact partial sums), the next period's randomizers; the record goes to the log
+    prepare      the pre-evaluation for cycle k+1 (Enc of [x̌(t+1); r(t+1)], EVAL answered a
+                 part per column, Dec+ of each part into exact partial sums while the next is
+                 evaluated), the next period's randomizers; the record goes to the log
 
 **One fault path.**  A fault is a `Fault` value (record.py).  Every stage reports it through
 `_Output.fail`, which writes exactly 0 A *at that instant* (if the cycle has not already written
