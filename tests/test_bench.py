@@ -29,8 +29,12 @@ def test_bench_reports_the_floor_and_the_kernel():
 
     r = json.loads(run("--bits", "64", "--trials", "3", "--reference-trials", "1", "--json").stdout)
     assert r["kernel"] == kernel.name() and r["exp_us"] > 0
-    # one limb at 64 bits: the general Montgomery product (the MULX ones are for 2 to 4 limbs)
-    assert r["arith"] == ("mpn" if kernel.compiled_available() and not kernel.FORCED_PURE else "gmpy2")
+    # one limb at 64 bits: the general Montgomery product (the MULX ones are for 2 to 4 limbs), or
+    # the IFMA lanes (two 52-bit limbs) where the CPU has them
+    if not kernel.compiled_available() or kernel.FORCED_PURE:
+        assert r["arith"] == "gmpy2"
+    else:
+        assert r["arith"] == ("ifma" if kernel._kernel.IFMA and kernel.ARITH == "auto" else "mpn")
     assert r["floor_exps"] == {"plant": 4 * 84 + 7 * 14, "controller": 5 * 14 + 7 * 84}
     for side in ("plant", "controller"):
         o = r["optimized"][side]
@@ -94,8 +98,9 @@ def test_bench_kernel_compares_the_two_products_where_both_apply():
     r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "bench-kernel", "--bits", "64,200", "--batches", "3", "--json"],
                        capture_output=True, text=True, check=True)
     rows = {row["bits"]: row for row in json.loads(r.stdout)}
-    assert rows[64]["products"] == ["mpn"]  # one limb: only the general path
-    assert rows[200]["products"] == (["mpn", "mulx"] if kernel._kernel.MULX else ["mpn"])
+    lanes = ["ifma"] if kernel._kernel.IFMA else []
+    assert rows[64]["products"] == lanes + ["mpn"]  # one limb: no MULX product
+    assert rows[200]["products"] == lanes + (["mpn", "mulx"] if kernel._kernel.MULX else ["mpn"])
     for row in rows.values():
-        assert set(row["us_per_item"]) == {"dec_12", "verify_12", "eval_online_1", "randomizers_12"}
+        assert set(row["us_per_item"]) == {"dec_12", "verify_12", "eval_online_1", "eval_12", "randomizers_12"}
         assert all(v > 0 for t in row["us_per_item"].values() for v in t.values())

@@ -274,7 +274,26 @@ def test_the_mulx_product_runs_wherever_the_cpu_has_it():
         with pytest.raises(ValueError, match="BMI2 and ADX"):
             kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="mulx")
     else:
-        assert kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8).arith == "mulx"
+        assert kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="mulx").arith == "mulx"
+
+
+def _cpu_has_ifma() -> bool:
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        return False
+    return "avx512f" in flags and "avx512ifma" in flags
+
+
+@needs_kernel
+def test_the_ifma_lanes_run_wherever_the_cpu_has_them():
+    # So that the lanes' equality tests below never skip silently on an x86-64 CI machine.
+    if _cpu_has_ifma() and os.uname().machine == "x86_64":
+        assert kernel._kernel.IFMA == 1
+    default = kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8).arith
+    assert default == ("ifma" if kernel._kernel.IFMA else "mulx" if kernel._kernel.MULX else "mpn")
+    with pytest.raises(ValueError, match="at most 258 bits"):  # five 52-bit limbs with 4p < 2^260
+        kernel._kernel.Group(2**258 + 1, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="ifma")  # 259 bits
 
 
 @pytest.fixture(scope="module")
@@ -295,12 +314,102 @@ def four_limb_groups():
     return out
 
 
+@pytest.fixture(scope="module")
+def lane_groups():
+    """The mpn product and the eight IFMA lanes on moduli at the lanes' edges: L limbs of 52 bits
+    hold p < 2^(52L − 2), so just below 2^(52L − 2) and just above 2^(52(L−1) − 2) for L = 1 … 5,
+    and the keys' own lengths (120, 160, 200 bits)."""
+    import gmpy2
+
+    moduli = [int(gmpy2.prev_prime(2**50))]
+    for L in range(2, 6):
+        moduli += [int(gmpy2.next_prime(2 ** (52 * (L - 1) - 2))), int(gmpy2.prev_prime(2 ** (52 * L - 2)))]
+    moduli += [T.gen(120)[0].p, T.gen(160)[0].p, T.gen(200)[0].p]
+    out = []
+    for p in moduli:
+        bases = [pow(3 + k, 2, p) for k in range(6)]
+        groups = {"mpn": kernel._kernel.Group(p, bases, GAMMA_DOMAIN, F_DOMAIN, 4, arith="mpn")}
+        if kernel._kernel.IFMA:
+            groups["ifma"] = kernel._kernel.Group(p, bases, GAMMA_DOMAIN, F_DOMAIN, 4, arith="ifma")
+        out.append((p, bases, groups))
+    return out
+
+
+@needs_kernel
+def test_lane_groups_use_the_lanes(lane_groups):
+    for _p, _bases, groups in lane_groups:
+        assert {a: g.arith for a, g in groups.items()} == {a: a for a in groups}
+
+
+@needs_kernel
+@settings(max_examples=120, deadline=None)
+@given(data=st.data())
+def test_batches_on_the_lanes_equal_pow_and_the_scalar_path(lane_groups, data):
+    # Batches of 1 to 19 (whole and part-filled vectors of eight), every lane with its own base and
+    # δ, some ciphertexts falsified in each way Dec and verify tell apart: each result against
+    # Python's pow, and the lanes' whole answer equal to the scalar path's.
+    p, _bases, groups = data.draw(st.sampled_from(lane_groups))
+    q = (p - 1) // 2
+    element = st.one_of(st.integers(1, p - 1), st.sampled_from([1, 2, p - 2, p - 1])).map(lambda v: pow(v, 2, p))
+    exponent = st.one_of(st.integers(0, q - 1), st.sampled_from([0, 1, 15, 16, q - 1]))
+    alpha, kappa_hat, tau0, tau1, kappa_inv = (data.draw(exponent) for _ in range(5))
+    kt = [data.draw(exponent) for _ in range(4)]
+    n = data.draw(st.integers(1, 19))
+    g0 = groups["mpn"]
+    cts, want_dec = [], []
+    for _ in range(n):
+        x0, eps = data.draw(element), data.draw(element)
+        x1, pi_hat = pow(x0, alpha, p), pow(x0, kappa_hat, p)
+        delta = g0.gamma(x0, x1, eps, pi_hat)
+        eta = g0.f(pow(x0, (tau0 + delta * tau1) % q, p))
+        how = data.draw(st.sampled_from(["good", "good", "good", "eta", "pi_hat", "x1", "shape"]))
+        if how == "good":
+            cts.append((x0, x1, eps, pi_hat, eta))
+            want_dec.append(eps * pow(x0, kappa_inv, p) % p)
+        elif how == "eta":
+            cts.append((x0, x1, eps, pi_hat, bytes(32)))
+            want_dec.append(None)
+        elif how == "pi_hat":
+            cts.append((x0, x1, eps, pi_hat * 4 % p, eta))
+            want_dec.append(None if pi_hat * 4 % p != pi_hat else eps * pow(x0, kappa_inv, p) % p)
+        elif how == "x1":  # not a DH pair: the caller's general path (False) unless it is one after all
+            cts.append((x0, x1 * 4 % p, eps, pi_hat, eta))
+            want_dec.append(False if x1 * 4 % p != x1 else eps * pow(x0, kappa_inv, p) % p)
+        else:
+            cts.append((0, x1, eps, pi_hat, eta))
+            want_dec.append(None)
+    for name, g in groups.items():
+        assert g.dec_dh(cts, alpha, kappa_hat, tau0, tau1, kappa_inv) == want_dec, name
+    # verify: η = f(T0 T1^δ) under k̃ for the ciphertexts drawn to carry it, Dec's η for the others
+    tagged, want_ver = [], []
+    for c in cts:
+        t0 = pow(c[0], kt[0], p) * pow(c[1], kt[1], p) % p
+        t1 = pow(c[0], kt[2], p) * pow(c[1], kt[3], p) % p
+        if c[0] and data.draw(st.booleans()):
+            c = c[:4] + (g0.f(t0 * pow(t1, g0.gamma(*c[:4]), p) % p),)
+        tagged.append(c)
+        want_ver.append((t0, t1) if c[0] and g0.f(t0 * pow(t1, g0.gamma(*c[:4]), p) % p) == c[4] else None)
+    for name, g in groups.items():
+        assert g.verify(tagged, *kt) == want_ver, name
+    # Eval's online half on a batch: each item against pow, and against one `eval` at a time
+    items = [[data.draw(element) for _ in range(12)] for _ in range(n)]
+    want = []
+    for it in items:
+        xs = [a * b % p for a, b in zip(it[:4], it[6:10])]
+        d = g0.gamma(*xs)
+        want.append((*xs, g0.f(it[4] * it[10] % p * pow(it[5] * it[11] % p, d, p) % p)))
+    for name, g in groups.items():
+        assert g.eval_many(items) == want, name
+        assert [g.eval(*it) for it in items[:2]] == want[:2], name
+
+
 @needs_kernel
 def test_four_limb_groups_use_the_product_asked_for(four_limb_groups):
     for _p, _bases, groups in four_limb_groups:
         assert {a: g.arith for a, g in groups.items()} == {a: a for a in groups}
-    for p in (T.gen(64)[0].p, 2**257 - 93):  # one limb, five limbs: the general path only
-        assert kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8).arith == "mpn"
+    for p in (T.gen(64)[0].p, 2**257 - 93):  # one limb, five limbs: the general path only (and the lanes)
+        assert kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="mpn").arith == "mpn"
+        assert kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8).arith == ("ifma" if kernel._kernel.IFMA else "mpn")
         with pytest.raises(ValueError, match="2 to 4 limbs"):
             kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="mulx")
 

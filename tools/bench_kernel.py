@@ -1,10 +1,12 @@
-"""`khe-stage bench-kernel`: the compiled kernel's two Montgomery products, side by side.
+"""`khe-stage bench-kernel`: the compiled kernel's Montgomery products, side by side.
 
-One key set per length, two kernel groups on it — the general `mpn` path and the MULX product
-(where it applies: keys of 65–256 bits, two to four limbs, on an x86-64 CPU with BMI2 and ADX) — and the same
-inputs for both: Dec of a 12-ciphertext reply part, verification of 12, the online half of one
-Eval, and 12 randomizers.  Batches alternate between the two products; the medians per item and
-their ratio are printed.  Both must give the same results, or the command fails.
+One key set per length, up to three kernel groups on it — the general `mpn` path, the MULX product
+(where it applies: keys of 65–256 bits, two to four limbs, on an x86-64 CPU with BMI2 and ADX) and
+`ifma`, which runs batches eight ciphertexts at a time on AVX-512 IFMA lanes (keys of at most 258
+bits, on a CPU with AVX512F and AVX512IFMA; single products as `mulx`) — and the same inputs for
+all: Dec of a 12-ciphertext reply part, verification of 12, the online half of one Eval, Eval of a
+12-product reply part, and 12 randomizers.  Batches rotate between the products; the medians per
+item and the ratios are printed.  All must give the same results, or the command fails.
 """
 from __future__ import annotations
 
@@ -27,20 +29,23 @@ def _operations(pk, skd, skh):
     k = kernel.KernelKHE(pk, skd=skd)
     bases = [pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1]
     groups = {}
-    for a in ("mpn", "mulx"):
+    for a in ("mpn", "mulx", "ifma"):
         try:
             groups[a] = kernel._kernel.Group(pk.p, bases, GAMMA_DOMAIN, F_DOMAIN, kernel.WINDOW_BITS, arith=a)
         except ValueError:
-            pass  # not 2 to 4 limbs, or no MULX here
+            pass  # this product does not apply at this length or on this CPU
     cts = [k.enc(pow(pk.g0, 7 + i, pk.p), r) for i, r in enumerate(k.randomizers(12))]
     cts = [tuple(int(v) for v in c[:4]) + (c[4],) for c in cts]
     ver = k.verify_many(cts)
     ev = [int(v) for v in (*cts[0][:4], ver[0].t0, ver[0].t1, *cts[1][:4], ver[1].t0, ver[1].t1)]
+    evs = [[int(v) for v in (*cts[i][:4], ver[i].t0, ver[i].t1, *cts[(i + 1) % 12][:4], ver[(i + 1) % 12].t0, ver[(i + 1) % 12].t1)]
+           for i in range(12)]  # a reply part's 12 products, each its own δ
     ws = [secrets.randbelow(pk.q) for _ in range(12)]
     ops = {
         "dec_12": (12, lambda g: g.dec_dh(cts, *k._dec_exponents)),
         "verify_12": (12, lambda g: g.verify(cts, *k._kt_int)),
         "eval_online_1": (1, lambda g: g.eval(*ev)),
+        "eval_12": (12, lambda g: g.eval_many(evs)),
         "randomizers_12": (12, lambda g: g.randomizers(ws)),
     }
     return groups, ops
@@ -61,10 +66,11 @@ def main(args) -> int:
         for name, (n, f) in ops.items():
             results = {a: f(g) for a, g in groups.items()}
             if len({json.dumps(r, default=lambda o: o.hex() if isinstance(o, bytes) else str(o)) for r in results.values()}) != 1:
-                raise AssertionError(f"the two products disagree on {name} at {bits} bits")
+                raise AssertionError(f"the products disagree on {name} at {bits} bits")
             times = {a: [] for a in groups}
+            names = sorted(groups)
             for b in range(args.batches):
-                for a in (sorted(groups) if b % 2 else sorted(groups, reverse=True)):
+                for a in names[b % len(names):] + names[: b % len(names)]:
                     t = time.perf_counter()
                     f(groups[a])
                     times[a].append(time.perf_counter() - t)
@@ -77,5 +83,7 @@ def main(args) -> int:
     for row in out:
         for name, t in row["us_per_item"].items():
             ratio = f"  mpn / mulx {t['mpn'] / t['mulx']:.2f}×" if "mulx" in t else "  (no MULX product at this length)"
+            if "ifma" in t:
+                ratio += f"  {'mulx' if 'mulx' in t else 'mpn'} / ifma {t['mulx' if 'mulx' in t else 'mpn'] / t['ifma']:.2f}×"
             print(f"{row['bits']:4d} bits  {name:15s} " + "  ".join(f"{a} {v:7.1f}" for a, v in sorted(t.items())) + ratio)
     return 0

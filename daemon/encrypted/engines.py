@@ -68,26 +68,34 @@ class ControllerEngine:
         flat = self.khe.verify_many([c for pair in enc_xi for c in pair])
         return [flat[2 * q : 2 * q + 2] for q in range(len(enc_xi))]
 
-    def evaluate_row(self, i: int, vxi, cols=None) -> list:
-        """[(Enc(Ψ̄_ij^1), Enc(Ψ̄_ij^2)) or ⊥ each] for row i (0-based) and the columns ``cols``
-        (default: all), given verified ξ̄ for those columns in that order."""
-        out = []
-        for q, j in enumerate(range(self.n) if cols is None else cols):
-            pair = []
-            for t in range(2):
-                vx = vxi[q][t]
-                vp = self.verified_phi(i, j, t)
-                if vx is BOTTOM or vp is BOTTOM:
-                    pair.append(BOTTOM)
-                    continue
-                prep: Prepared | None = self._prepared[i][j][t]
-                self._prepared[i][j][t] = None  # a randomizer is used once
-                if prep is None or prep.source is not vp.c:
-                    prep = self.khe.prepare(vp, self.khe.randomizers(1)[0])
-                pair.append(self.khe.eval_prepared(prep, vx))
-            out.append(tuple(pair))
-        return out
+    def evaluate(self, rows, vxi, cols=None) -> dict:
+        """{i: [(Enc(Ψ̄_ij^1), Enc(Ψ̄_ij^2)) or ⊥ each]} for the rows ``rows`` (0-based) and the
+        columns ``cols`` (default: all), given verified ξ̄ for those columns in that order.  The
+        Evals run as one batch (`eval_prepared_many`)."""
+        out, jobs, slots = {}, [], []
+        for i in rows:
+            row = out[i] = []
+            for q, j in enumerate(range(self.n) if cols is None else cols):
+                pair = [BOTTOM, BOTTOM]
+                for t in range(2):
+                    vx = vxi[q][t]
+                    vp = self.verified_phi(i, j, t)
+                    if vx is BOTTOM or vp is BOTTOM:
+                        continue
+                    prep: Prepared | None = self._prepared[i][j][t]
+                    self._prepared[i][j][t] = None  # a randomizer is used once
+                    if prep is None or prep.source is not vp.c:
+                        prep = self.khe.prepare(vp, self.khe.randomizers(1)[0])
+                    jobs.append((prep, vx))
+                    slots.append((pair, t))
+                row.append(pair)
+        for (pair, t), c in zip(slots, self.khe.eval_prepared_many(jobs)):
+            pair[t] = c
+        return {i: [tuple(pair) for pair in row] for i, row in out.items()}
 
+    def evaluate_row(self, i: int, vxi, cols=None) -> list:
+        """`evaluate` for one row: [(Enc(Ψ̄_ij^1), Enc(Ψ̄_ij^2)) or ⊥ each]."""
+        return self.evaluate([i], vxi, cols)[i]
 
     def answer(self, rows: list[int], cols: list[int], enc_xi, compute_anyway=None, by_column: bool = False):
         """The reply to one request, part by part: yields (part, last, eval_bottoms, {i: row},
@@ -125,7 +133,7 @@ class ControllerEngine:
             vx = self.verify_xi([pair])
             bottoms = bottoms + [(i + 1, j + 1, t + 1) for i in range(self.m) for t in range(2)
                                  if vx[0][t] is BOTTOM or self.verified_phi(i, j, t) is BOTTOM]
-            out = {i: self.evaluate_row(i, vx, [j]) for i in rows}
+            out = self.evaluate(rows, vx, [j])
             yield part, part == len(cols) - 1, bottoms, out, None
 
 # ---- the plant's side (sk_d) -----------------------------------------------------------------

@@ -299,6 +299,9 @@ static void mont_mul_mulx(const Mont *m, mp_limb_t *r, const mp_limb_t *a, const
 static int cpu_has_mulx_adx(void) { return 0; }
 #endif
 
+/* the eight-lane batch products (below) need the same compilers and CPU family */
+#define KHE_LANES KHE_MULX
+
 /* r = a·b·R^(−1) mod p for a, b < p (r may alias a or b); t: scratch of 2n + 1 limbs. */
 static void mont_mul(const Mont *m, mp_limb_t *r, const mp_limb_t *a, const mp_limb_t *b, mp_limb_t *t) {
 #if KHE_MULX
@@ -335,6 +338,15 @@ typedef struct {
     mp_limb_t *entries; /* rows × (2^w − 1) × n limbs */
 } FixedBase;
 
+#define LANES 8      /* 64-bit lanes of a 512-bit vector */
+#define LANES_MAXL 5 /* 52-bit limbs: p of at most 258 bits */
+typedef struct {
+    int L;                    /* 52-bit limbs of p; 0: batches do not use the lanes */
+    uint64_t p52[LANES_MAXL]; /* p */
+    uint64_t k0;              /* −p^(−1) mod 2^52 */
+    uint64_t one[LANES_MAXL]; /* R mod p, R = 2^(52L) */
+} Lanes;
+
 /* ---- the group: p, q, widths, the hash domains and the fixed-base tables ------------------- */
 typedef struct {
     PyObject_HEAD
@@ -344,6 +356,7 @@ typedef struct {
     size_t gamma_len, f_len;
     int have_bases, have_numbers;
     Mont mont;
+    Lanes lanes;
     FixedBase fb[NBASES];
 } Group;
 
@@ -560,6 +573,219 @@ static void f_hash(Group *g, Scratch *s, unsigned char out[32], const mpz_t z) {
     sha256_final(&c, out);
 }
 
+/* ---- eight lanes: AVX-512 IFMA Montgomery products for batches (Dec, verification, Eval) ------
+ * A batch's ciphertexts go through the same sequence of products, so eight of them run at once,
+ * one per 64-bit lane of a 512-bit vector, with VPMADD52LUQ/HUQ (52 × 52-bit products, low and high
+ * halves added to 64-bit lanes).  A number is L limbs of 52 bits, R = 2^(52L); p < 2^(52L − 2)
+ * (4p < R), so a Montgomery product of two numbers below 2p is below 2p and never needs the final
+ * subtraction (Gueron and Krasnov's "almost Montgomery multiplication"); a number leaves the lanes
+ * through a product with 1, which lands below p.  Operand scanning as in the scalar CIOS product:
+ * for each limb b_i, X += a·b_i, y = X_0·k0 mod 2^52, X += y·p, X >>= 52 — the accumulators are
+ * 64-bit lanes, so carries wait until the end (at most 4L + 1 52-bit terms meet in one lane).
+ * Measured beside the 4-limb MULX product (dependent chains): ~5 ns against ~20–35 ns per product
+ * at 200 bits (`khe-stage bench-kernel`, "lanes" against "mulx").  Used where the CPU has AVX512F
+ * and AVX512IFMA and the OS saves the ZMM state (CPUID leaves 1 and 7, XGETBV); `arith="mulx"` or
+ * `"mpn"` turns it off, so tests prove the paths equal. */
+#if KHE_LANES
+#define LANE_TARGET __attribute__((target("avx512f,avx512ifma")))
+#define M52 (((uint64_t)1 << 52) - 1)
+#define LANE_W 4                       /* the shared chain's digit width, as SHARED_W */
+#define LANE_ROWS ((52 * LANES_MAXL + LANE_W - 1) / LANE_W)
+
+static int cpu_has_ifma(void) {
+    unsigned a, b, c, d;
+    if (!__get_cpuid(1, &a, &b, &c, &d) || !(c & (1u << 27))) return 0; /* OSXSAVE: XGETBV is usable */
+    unsigned lo, hi;
+    __asm__ volatile("xgetbv" : "=a"(lo), "=d"(hi) : "c"(0));
+    if ((lo & 0xe6) != 0xe6) return 0; /* the OS saves SSE, AVX, opmask and both halves of ZMM */
+    if (!__get_cpuid_count(7, 0, &a, &b, &c, &d)) return 0;
+    return (b & (1u << 16)) && (b & (1u << 21)); /* AVX512F and AVX512IFMA */
+}
+
+typedef __m512i Vec[LANES_MAXL]; /* one number per lane, limb-major */
+
+/* r = a·b·R^(−1) mod p (< 2p) in each lane, for a, b < 2p with 52-bit limbs; r may alias a or b.
+ * Inlined with L a constant (lane_mul below), so every loop unrolls into straight-line code. */
+LANE_TARGET static inline __attribute__((always_inline)) void lane_mul_n(const int L, const Lanes *ln, __m512i *r,
+                                                                          const __m512i *a, const __m512i *b) {
+    __m512i X[LANES_MAXL + 1], P[LANES_MAXL];
+    const __m512i z = _mm512_setzero_si512(), k0 = _mm512_set1_epi64((long long)ln->k0);
+    _Pragma("GCC unroll 8") for (int j = 0; j < L; j++) P[j] = _mm512_set1_epi64((long long)ln->p52[j]);
+    _Pragma("GCC unroll 8") for (int j = 0; j <= L; j++) X[j] = z;
+    _Pragma("GCC unroll 8") for (int i = 0; i < L; i++) {
+        const __m512i bi = b[i];
+        _Pragma("GCC unroll 8") for (int j = 0; j < L; j++) X[j] = _mm512_madd52lo_epu64(X[j], a[j], bi);
+        _Pragma("GCC unroll 8") for (int j = 0; j < L; j++) X[j + 1] = _mm512_madd52hi_epu64(X[j + 1], a[j], bi);
+        const __m512i y = _mm512_madd52lo_epu64(z, X[0], k0); /* (X_0 mod 2^52)·k0 mod 2^52 */
+        _Pragma("GCC unroll 8") for (int j = 0; j < L; j++) X[j] = _mm512_madd52lo_epu64(X[j], P[j], y);
+        _Pragma("GCC unroll 8") for (int j = 0; j < L; j++) X[j + 1] = _mm512_madd52hi_epu64(X[j + 1], P[j], y);
+        X[1] = _mm512_add_epi64(X[1], _mm512_srli_epi64(X[0], 52)); /* X_0 ≡ 0 mod 2^52 now */
+        _Pragma("GCC unroll 8") for (int j = 0; j < L; j++) X[j] = X[j + 1];
+        X[L] = z;
+    }
+    const __m512i mask = _mm512_set1_epi64((long long)(M52));
+    __m512i c = z;
+    _Pragma("GCC unroll 8") for (int j = 0; j < L; j++) {
+        const __m512i t = _mm512_add_epi64(X[j], c);
+        r[j] = _mm512_and_si512(t, mask);
+        c = _mm512_srli_epi64(t, 52);
+    }
+}
+
+LANE_TARGET static void lane_mul1(const Lanes *ln, __m512i *r, const __m512i *a, const __m512i *b) { lane_mul_n(1, ln, r, a, b); }
+LANE_TARGET static void lane_mul2(const Lanes *ln, __m512i *r, const __m512i *a, const __m512i *b) { lane_mul_n(2, ln, r, a, b); }
+LANE_TARGET static void lane_mul3(const Lanes *ln, __m512i *r, const __m512i *a, const __m512i *b) { lane_mul_n(3, ln, r, a, b); }
+LANE_TARGET static void lane_mul4(const Lanes *ln, __m512i *r, const __m512i *a, const __m512i *b) { lane_mul_n(4, ln, r, a, b); }
+LANE_TARGET static void lane_mul5(const Lanes *ln, __m512i *r, const __m512i *a, const __m512i *b) { lane_mul_n(5, ln, r, a, b); }
+
+LANE_TARGET static void lane_mul(const Lanes *ln, __m512i *r, const __m512i *a, const __m512i *b) {
+    switch (ln->L) {
+    case 1: lane_mul1(ln, r, a, b); break;
+    case 2: lane_mul2(ln, r, a, b); break;
+    case 3: lane_mul3(ln, r, a, b); break;
+    case 4: lane_mul4(ln, r, a, b); break;
+    default: lane_mul5(ln, r, a, b); break;
+    }
+}
+
+/* the 52-bit limbs of x (0 ≤ x < 2^(52L)) */
+static void limbs52(const Lanes *ln, uint64_t *out, const mpz_t x) {
+    uint64_t w[LANES_MAXL + 2] = {0};
+    size_t count = 0;
+    mpz_export(w, &count, -1, sizeof(uint64_t), 0, 0, x);
+    for (int k = 0; k < ln->L; k++) {
+        unsigned bit = 52u * (unsigned)k, i = bit / 64, s = bit % 64;
+        uint64_t v = w[i] >> s;
+        if (s > 12) v |= w[i + 1] << (64 - s);
+        out[k] = v & (M52);
+    }
+}
+
+/* v[lane] = x[lane]·R mod p (Montgomery form); t: scratch */
+LANE_TARGET static void lanes_in(const Lanes *ln, const mpz_t p, __m512i *v, mpz_t *const x[LANES], mpz_t t) {
+    uint64_t cols[LANES_MAXL][LANES] __attribute__((aligned(64)));
+    for (int lane = 0; lane < LANES; lane++) {
+        uint64_t limbs[LANES_MAXL];
+        mpz_mul_2exp(t, *x[lane], 52u * (unsigned)ln->L);
+        mpz_mod(t, t, p);
+        limbs52(ln, limbs, t);
+        for (int k = 0; k < ln->L; k++) cols[k][lane] = limbs[k];
+    }
+    for (int k = 0; k < ln->L; k++) v[k] = _mm512_load_si512(cols[k]);
+}
+
+/* out[lane] = v[lane]·R^(−1) mod p, fully reduced */
+LANE_TARGET static void lanes_out(const Lanes *ln, mpz_t *const out[LANES], const __m512i *v) {
+    Vec one, r;
+    one[0] = _mm512_set1_epi64(1);
+    for (int k = 1; k < ln->L; k++) one[k] = _mm512_setzero_si512();
+    lane_mul(ln, r, v, one); /* below p + 1, and never p itself: v is a unit */
+    uint64_t cols[LANES_MAXL][LANES] __attribute__((aligned(64)));
+    for (int k = 0; k < ln->L; k++) _mm512_store_si512(cols[k], r[k]);
+    for (int lane = 0; lane < LANES; lane++) {
+        uint64_t w[LANES_MAXL + 1] = {0};
+        for (int k = 0; k < ln->L; k++) {
+            unsigned bit = 52u * (unsigned)k, i = bit / 64, s = bit % 64;
+            w[i] |= cols[k][lane] << s;
+            if (s > 12) w[i + 1] |= cols[k][lane] >> (64 - s);
+        }
+        mpz_import(*out[lane], LANES_MAXL + 1, -1, sizeof(uint64_t), 0, 0, w);
+    }
+}
+
+/* chain[j] = x^(2^(w·j)), j < rows, in every lane */
+LANE_TARGET static void lanes_chain(const Lanes *ln, Vec *chain, int rows, const __m512i *x) {
+    for (int k = 0; k < ln->L; k++) chain[0][k] = x[k];
+    for (int j = 1; j < rows; j++) {
+        lane_mul(ln, chain[j], chain[j - 1], chain[j - 1]);
+        for (int s = 1; s < LANE_W; s++) lane_mul(ln, chain[j], chain[j], chain[j]);
+    }
+}
+
+/* out = x^e[lane] in each lane, Montgomery form, from x's chain (Yao, as shared_base_pow): bucket
+ * B_d = Π_{j: d_j = d} c_j, then Π_d B_d^d as a running product.  Where all lanes have the same digit
+ * (a key's exponent) a bucket takes c_j as one vector; elsewhere each lane's bucket is gathered,
+ * multiplied and scattered back.  Every exponent is below 2^(w·rows). */
+/* the base-2^w digits d_j of e ≥ 0, j < rows, at out[j·stride] (w = 4 divides the limb size) */
+static void exp_digits(const mpz_t e, int rows, uint8_t *out, int stride) {
+    size_t n = mpz_size(e);
+    for (int j = 0; j < rows; j++) {
+        size_t bit = (size_t)j * LANE_W, limb = bit / GMP_NUMB_BITS;
+        out[(size_t)j * stride] = limb < n ? (uint8_t)((mpz_getlimbn(e, (mp_size_t)limb) >> (bit % GMP_NUMB_BITS)) & ((1u << LANE_W) - 1)) : 0;
+    }
+}
+
+/* digits[j·LANES + lane], or with `uniform` digits[j] for every lane (a key's exponent) */
+LANE_TARGET static void lanes_pow(const Lanes *ln, __m512i *out, Vec *chain, int rows, const uint8_t *digits, int uniform) {
+    const int L = ln->L;
+    Vec buckets[(1 << LANE_W) - 1];
+    unsigned touched = 0; /* bit d − 1: bucket d differs from 1 in some lane */
+    memset(buckets, 0, sizeof buckets); /* defined values in the lanes a gather reads but never keeps */
+    for (int j = 0; j < rows; j++) {
+        uint64_t d[LANES] __attribute__((aligned(64)));
+        int same = 1, any = 0;
+        for (int lane = 0; lane < LANES; lane++) {
+            d[lane] = uniform ? digits[j] : digits[(size_t)j * LANES + lane];
+            same &= d[lane] == d[0];
+            any |= d[lane] != 0;
+        }
+        if (!any) continue;
+        if (same) {
+            unsigned bit = 1u << (d[0] - 1);
+            if (touched & bit) lane_mul(ln, buckets[d[0] - 1], buckets[d[0] - 1], chain[j]);
+            else { for (int k = 0; k < L; k++) buckets[d[0] - 1][k] = chain[j][k]; touched |= bit; }
+            continue;
+        }
+        for (int lane = 0; lane < LANES; lane++) { /* the lanes' buckets start at 1 (Montgomery: R mod p) */
+            if (!d[lane] || (touched & (1u << (d[lane] - 1)))) continue;
+            for (int k = 0; k < L; k++) buckets[d[lane] - 1][k] = _mm512_set1_epi64((long long)ln->one[k]);
+            touched |= 1u << (d[lane] - 1);
+        }
+        uint64_t at_words[LANES] __attribute__((aligned(64))); /* word of (d − 1, limb 0, lane) in buckets */
+        __mmask8 live = 0;
+        for (int lane = 0; lane < LANES; lane++) {
+            at_words[lane] = d[lane] ? (d[lane] - 1) * LANES_MAXL * LANES + (uint64_t)lane : (uint64_t)lane;
+            if (d[lane]) live |= (__mmask8)(1u << lane);
+        }
+        const __m512i at = _mm512_load_si512(at_words); /* dead lanes read bucket 1 and write nothing */
+        Vec v;
+        for (int k = 0; k < L; k++)
+            v[k] = _mm512_i64gather_epi64(_mm512_add_epi64(at, _mm512_set1_epi64(8LL * k)), (const void *)buckets, 8);
+        lane_mul(ln, v, v, chain[j]);
+        for (int k = 0; k < L; k++)
+            _mm512_mask_i64scatter_epi64((void *)buckets, live, _mm512_add_epi64(at, _mm512_set1_epi64(8LL * k)), v[k], 8);
+    }
+    Vec run, acc;
+    int run_started = 0, acc_started = 0;
+    for (int d = (1 << LANE_W) - 1; d >= 1; d--) {
+        if (touched & (1u << (d - 1))) {
+            if (run_started) lane_mul(ln, run, run, buckets[d - 1]);
+            else { for (int k = 0; k < L; k++) run[k] = buckets[d - 1][k]; run_started = 1; }
+        }
+        if (!run_started) continue;
+        if (acc_started) lane_mul(ln, acc, acc, run);
+        else { for (int k = 0; k < L; k++) acc[k] = run[k]; acc_started = 1; }
+    }
+    for (int k = 0; k < L; k++) out[k] = acc_started ? acc[k] : _mm512_set1_epi64((long long)ln->one[k]);
+}
+
+/* the lanes' constants for p (L limbs of 52 bits, p < 2^(52L − 2)) */
+static void lanes_setup(Group *g, int L) {
+    Lanes *ln = &g->lanes;
+    ln->L = L;
+    limbs52(ln, ln->p52, g->p);
+    ln->k0 = neg_inverse(mpz_getlimbn(g->p, 0)) & (M52); /* −p^(−1) mod 2^64, so also mod 2^52 */
+    mpz_t r;
+    mpz_init_set_ui(r, 1);
+    mpz_mul_2exp(r, r, 52u * (unsigned)L);
+    mpz_mod(r, r, g->p);
+    limbs52(ln, ln->one, r);
+    mpz_clear(r);
+}
+#else
+static int cpu_has_ifma(void) { return 0; }
+#endif
+
 static int equal32(const unsigned char *a, const unsigned char *b) { /* constant time, like hmac.compare_digest */
     unsigned char d = 0;
     for (int i = 0; i < 32; i++) d |= a[i] ^ b[i];
@@ -616,6 +842,151 @@ static int batch_parse(Group *g, Batch *b, PyObject *seq, unsigned char *buf) {
     return 1;
 }
 
+/* ---- the batch operations on eight lanes ------------------------------------------------------ */
+#if KHE_LANES
+static int lane_rows(Group *g) { return (int)((mpz_sizeinbase(g->q, 2) + LANE_W - 1) / LANE_W); }
+
+static int fits_rows(const mpz_t e, int rows) { return mpz_sizeinbase(e, 2) <= (size_t)rows * LANE_W; }
+
+/* how many of a batch's `count` items go to the lanes: every whole vector of eight, and the rest
+ * where it is at least the number from which one vector beats single products.  Measured on
+ * batches of 1 … 8 (Dec, verify, Eval, each item its own base): at 200 bits, against the 4-limb
+ * MULX product, two items came out even (0.92–1.16×) and three won (1.29–1.87×); at 120 bits
+ * four were even and five won. */
+static Py_ssize_t lanes_share(Group *g, Py_ssize_t count) {
+    Py_ssize_t tail = count % LANES, least = g->mont.n >= 4 ? 3 : 4;
+    return count - tail + (tail >= least ? tail : 0);
+}
+
+/* Dec's α path (Group_dec_dh) for the ciphertexts `idx` that passed its shape checks, eight at a time:
+ * x0's chain once, then x0^α, x0^κ̂, x0^(τ0 + δτ1), x0^(q − κ) from it.  Unlike the scalar loop it
+ * computes all four before it looks at any (the lanes move together); the results are the same. */
+LANE_TARGET static void dec_dh_lanes(Group *g, Scratch *s, Batch *b, mpz_t *k, const Py_ssize_t *idx, Py_ssize_t count,
+                                     mpz_t *m, char *state) {
+    const Lanes *ln = &g->lanes;
+    const int rows = lane_rows(g);
+    Vec chain[LANE_ROWS], v;
+    uint8_t fixed[3][LANE_ROWS], tag_digits[LANE_ROWS * LANES]; /* α, κ̂, q − κ; τ0 + δτ1 per lane */
+    const int which[3] = {0, 1, 4};
+    for (int q = 0; q < 3; q++) exp_digits(k[which[q]], rows, fixed[q], 1);
+    mpz_t r[4][LANES];
+    for (int lane = 0; lane < LANES; lane++)
+        for (int q = 0; q < 4; q++) mpz_init(r[q][lane]);
+    for (Py_ssize_t c0 = 0; c0 < count; c0 += LANES) {
+        mpz_t *x0s[LANES];
+        for (int lane = 0; lane < LANES; lane++) {
+            Py_ssize_t i = idx[c0 + lane < count ? c0 + lane : c0]; /* spare lanes repeat the first */
+            mpz_t *x = b->x + 4 * i;
+            x0s[lane] = &x[0];
+            gamma_hash(g, s, s->b, x[0], x[1], x[2], x[3]);
+            mpz_mul(s->c, s->b, k[3]); mpz_add(s->c, s->c, k[2]); mpz_mod(s->c, s->c, g->q);
+            exp_digits(s->c, rows, tag_digits + lane, LANES);
+        }
+        lanes_in(ln, g->p, v, x0s, s->t);
+        lanes_chain(ln, chain, rows, v);
+        for (int q = 0; q < 4; q++) { /* r: x0^α, x0^κ̂, x0^(τ0 + δτ1), x0^(q − κ) */
+            mpz_t *outs[LANES];
+            for (int lane = 0; lane < LANES; lane++) outs[lane] = &r[q][lane];
+            if (q == 2) lanes_pow(ln, v, chain, rows, tag_digits, 0);
+            else lanes_pow(ln, v, chain, rows, fixed[q < 2 ? q : 2], 1);
+            lanes_out(ln, outs, v);
+        }
+        for (int lane = 0; lane < LANES && c0 + lane < count; lane++) {
+            Py_ssize_t i = idx[c0 + lane];
+            mpz_t *x = b->x + 4 * i;
+            if (mpz_cmp(r[0][lane], x[1]) != 0) { /* not a DH pair: as the scalar loop */
+                if (in_group(g, x[1]) && in_group(g, x[3])) state[i] = 2;
+                continue;
+            }
+            if (mpz_cmp(r[1][lane], x[3]) != 0) continue;
+            unsigned char eta[32];
+            f_hash(g, s, eta, r[2][lane]);
+            if (!equal32(eta, b->eta + 32 * i)) continue;
+            mpz_mul(m[i], x[2], r[3][lane]); mpz_mod(m[i], m[i], g->p);
+            state[i] = 1;
+        }
+    }
+    for (int lane = 0; lane < LANES; lane++)
+        for (int q = 0; q < 4; q++) mpz_clear(r[q][lane]);
+}
+
+/* verify's tags (Group_verify) for the ciphertexts `idx` that passed its shape checks, eight at a
+ * time: T0 = x0^k̃00 x1^k̃01 and T1 = x0^k̃10 x1^k̃11 over the chains of x0 and x1, then T0 T1^δ over
+ * T1's; good[i] says whether η = f(T0 T1^δ). */
+LANE_TARGET static void verify_lanes(Group *g, Scratch *s, Batch *b, mpz_t *kt, const Py_ssize_t *idx, Py_ssize_t count,
+                                     mpz_t *t, char *good) {
+    const Lanes *ln = &g->lanes;
+    const int rows = lane_rows(g);
+    Vec chain[LANE_ROWS], v, a0, a1, c0v, c1v, t0, t1;
+    uint8_t fixed[4][LANE_ROWS], delta_digits[LANE_ROWS * LANES];
+    for (int q = 0; q < 4; q++) exp_digits(kt[q], rows, fixed[q], 1);
+    mpz_t tag[LANES];
+    for (int lane = 0; lane < LANES; lane++) mpz_init(tag[lane]);
+    for (Py_ssize_t c0 = 0; c0 < count; c0 += LANES) {
+        mpz_t *xs[2][LANES], *t0s[LANES], *t1s[LANES], *tags[LANES];
+        for (int lane = 0; lane < LANES; lane++) {
+            Py_ssize_t i = idx[c0 + lane < count ? c0 + lane : c0];
+            mpz_t *x = b->x + 4 * i;
+            xs[0][lane] = &x[0]; xs[1][lane] = &x[1];
+            t0s[lane] = &t[2 * i]; t1s[lane] = &t[2 * i + 1]; tags[lane] = &tag[lane];
+            gamma_hash(g, s, s->c, x[0], x[1], x[2], x[3]);
+            exp_digits(s->c, rows, delta_digits + lane, LANES);
+        }
+        lanes_in(ln, g->p, v, xs[0], s->t);
+        lanes_chain(ln, chain, rows, v);
+        lanes_pow(ln, a0, chain, rows, fixed[0], 1);  /* x0^k̃00 */
+        lanes_pow(ln, c0v, chain, rows, fixed[2], 1); /* x0^k̃10 */
+        lanes_in(ln, g->p, v, xs[1], s->t);
+        lanes_chain(ln, chain, rows, v);
+        lanes_pow(ln, a1, chain, rows, fixed[1], 1);  /* x1^k̃01 */
+        lanes_pow(ln, c1v, chain, rows, fixed[3], 1); /* x1^k̃11 */
+        lane_mul(ln, t0, a0, a1); /* Montgomery forms multiply into the Montgomery form of the product */
+        lane_mul(ln, t1, c0v, c1v);
+        if (c0 + LANES > count) /* spare lanes write scratch, not another ciphertext's tags */
+            for (int lane = (int)(count - c0); lane < LANES; lane++) { t0s[lane] = &tag[lane]; t1s[lane] = &tag[lane]; }
+        lanes_out(ln, t0s, t0);
+        lanes_out(ln, t1s, t1);
+        lanes_chain(ln, chain, rows, t1);
+        lanes_pow(ln, v, chain, rows, delta_digits, 0);
+        lane_mul(ln, v, v, t0); /* T0 T1^δ */
+        lanes_out(ln, tags, v);
+        for (int lane = 0; lane < LANES && c0 + lane < count; lane++) {
+            Py_ssize_t i = idx[c0 + lane];
+            unsigned char eta[32];
+            f_hash(g, s, eta, tag[lane]);
+            good[i] = equal32(eta, b->eta + 32 * i);
+        }
+    }
+    for (int lane = 0; lane < LANES; lane++) mpz_clear(tag[lane]);
+}
+/* tag[i] = T0 T1^δ for the Eval items of Group_eval_many (v: 12 numbers per item, T0 at 4, T1 at 5,
+ * δ at 6), eight at a time: T1's chain, then T1^δ with each lane's own δ. */
+LANE_TARGET static void eval_lanes(Group *g, Scratch *s, mpz_t *v, Py_ssize_t n, mpz_t *tag) {
+    const Lanes *ln = &g->lanes;
+    const int rows = lane_rows(g);
+    Vec chain[LANE_ROWS], x, t0;
+    uint8_t delta_digits[LANE_ROWS * LANES];
+    mpz_t spare;
+    mpz_init(spare);
+    for (Py_ssize_t c0 = 0; c0 < n; c0 += LANES) {
+        mpz_t *t0s[LANES], *t1s[LANES], *outs[LANES];
+        for (int lane = 0; lane < LANES; lane++) {
+            Py_ssize_t i = c0 + lane < n ? c0 + lane : c0; /* spare lanes repeat the first */
+            t0s[lane] = &v[12 * i + 4]; t1s[lane] = &v[12 * i + 5];
+            outs[lane] = c0 + lane < n ? &tag[i] : &spare;
+            exp_digits(v[12 * i + 6], rows, delta_digits + lane, LANES);
+        }
+        lanes_in(ln, g->p, x, t1s, s->t);
+        lanes_chain(ln, chain, rows, x);
+        lanes_pow(ln, x, chain, rows, delta_digits, 0);
+        lanes_in(ln, g->p, t0, t0s, s->t);
+        lane_mul(ln, x, x, t0);
+        lanes_out(ln, outs, x);
+    }
+    mpz_clear(spare);
+}
+#endif
+
 /* ---- methods --------------------------------------------------------------------------------- */
 static int get_mpz_arg(Group *g, mpz_t out, PyObject *o, unsigned char *buf, const char *what) {
     if (!mpz_from_py(out, o, buf, g->width)) {
@@ -664,8 +1035,8 @@ static int Group_init(Group *g, PyObject *args, PyObject *kw) {
     const char *arith = "auto";
     if (!PyArg_ParseTupleAndKeywords(args, kw, "OOy*y*|is", names, &p, &bases, &gd, &fd, &window, &arith)) return -1;
     int ok = 0;
-    if (strcmp(arith, "auto") && strcmp(arith, "mpn") && strcmp(arith, "mulx")) {
-        PyErr_SetString(PyExc_ValueError, "arith must be 'auto', 'mpn' or 'mulx'");
+    if (strcmp(arith, "auto") && strcmp(arith, "mpn") && strcmp(arith, "mulx") && strcmp(arith, "ifma")) {
+        PyErr_SetString(PyExc_ValueError, "arith must be 'auto', 'mpn', 'mulx' or 'ifma'");
         goto done;
     }
     if (g->width) { PyErr_SetString(PyExc_RuntimeError, "a Group is initialised once"); goto done; }
@@ -694,6 +1065,16 @@ static int Group_init(Group *g, PyObject *args, PyObject *kw) {
     if (!strcmp(arith, "mulx") && !g->mont.mulx) {
         PyMem_Free(buf);
         PyErr_SetString(PyExc_ValueError, "arith='mulx' needs a p of 2 to 4 limbs (65 to 256 bits) and a CPU with BMI2 and ADX");
+        goto done;
+    }
+#if KHE_LANES
+    /* the eight lanes for batches, unless a scalar product is asked for by name */
+    if (strcmp(arith, "mpn") && strcmp(arith, "mulx") && (nbits + 2 + 51) / 52 <= LANES_MAXL && cpu_has_ifma())
+        lanes_setup(g, (int)((nbits + 2 + 51) / 52));
+#endif
+    if (!strcmp(arith, "ifma") && !g->lanes.L) {
+        PyMem_Free(buf);
+        PyErr_SetString(PyExc_ValueError, "arith='ifma' needs a p of at most 258 bits and a CPU with AVX512F and AVX512IFMA");
         goto done;
     }
     g->gamma_len = (size_t)gd.len; g->f_len = (size_t)fd.len;
@@ -828,15 +1209,28 @@ static PyObject *Group_verify(Group *g, PyObject *args) {
     PyObject *out = NULL;
     mpz_t *t = NULL;
     char *good = NULL;
+    Py_ssize_t *idx = NULL, count = 0, in_lanes = 0;
     if (!mpz_args(g, kt, ko, 4, s.buf, NULL, "k̃")) goto done;
     if (!batch_parse(g, &b, cts, s.buf)) goto done;
     t = PyMem_Malloc(sizeof(mpz_t) * 2 * (b.n ? b.n : 1));
     good = PyMem_Calloc(b.n ? b.n : 1, 1);
     if (!t || !good) { PyErr_NoMemory(); goto done; }
     for (Py_ssize_t i = 0; i < 2 * b.n; i++) mpz_init(t[i]);
-    for (Py_ssize_t i = 0; i < b.n; i++) {
+    idx = PyMem_Malloc(sizeof(Py_ssize_t) * (b.n ? b.n : 1));
+    if (!idx) { PyErr_NoMemory(); goto done; }
+    for (Py_ssize_t i = 0; i < b.n; i++) { /* the shape: four elements of G (else ⊥) */
         mpz_t *x = b.x + 4 * i;
-        if (!b.ok[i] || !in_group(g, x[0]) || !in_group(g, x[1]) || !in_group(g, x[2]) || !in_group(g, x[3])) continue;
+        if (b.ok[i] && in_group(g, x[0]) && in_group(g, x[1]) && in_group(g, x[2]) && in_group(g, x[3])) idx[count++] = i;
+    }
+#if KHE_LANES
+    if (g->lanes.L && fits_rows(kt[0], lane_rows(g)) && fits_rows(kt[1], lane_rows(g)) && fits_rows(kt[2], lane_rows(g))
+        && fits_rows(kt[3], lane_rows(g)))
+        in_lanes = lanes_share(g, count);
+    verify_lanes(g, &s, &b, kt, idx, in_lanes, t, good);
+#endif
+    for (Py_ssize_t c = in_lanes; c < count; c++) {
+        Py_ssize_t i = idx[c];
+        mpz_t *x = b.x + 4 * i;
         if (g->mont.mulx) { /* x0^k̃00, x0^k̃10 over x0's chain; x1^k̃01, x1^k̃11 over x1's */
             shared_base_set(g, &sb, x[0]);
             shared_base_pow(g, &sb, t[2 * i], x[0], kt[0]);
@@ -873,6 +1267,7 @@ static PyObject *Group_verify(Group *g, PyObject *args) {
     }
 done:
     if (t) { for (Py_ssize_t i = 0; i < 2 * b.n; i++) mpz_clear(t[i]); PyMem_Free(t); }
+    PyMem_Free(idx);
     PyMem_Free(good);
     batch_free(&b);
     mpz_clear_n(kt, 4);
@@ -935,15 +1330,27 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
     PyObject *out = NULL;
     mpz_t *m = NULL;
     char *state = NULL; /* 0 ⊥, 1 plaintext, 2 general path */
+    Py_ssize_t *idx = NULL, count = 0, in_lanes = 0; /* the well-shaped ones; the first in_lanes go to the lanes */
     if (!mpz_args(g, k, ko, 5, s.buf, NULL, "a Dec exponent")) goto done;
     if (!batch_parse(g, &b, cts, s.buf)) goto done;
     m = PyMem_Malloc(sizeof(mpz_t) * (b.n ? b.n : 1));
     state = PyMem_Calloc(b.n ? b.n : 1, 1);
     if (!m || !state) { PyErr_NoMemory(); goto done; }
     for (Py_ssize_t i = 0; i < b.n; i++) mpz_init(m[i]);
-    for (Py_ssize_t i = 0; i < b.n; i++) {
+    idx = PyMem_Malloc(sizeof(Py_ssize_t) * (b.n ? b.n : 1));
+    if (!idx) { PyErr_NoMemory(); goto done; }
+    for (Py_ssize_t i = 0; i < b.n; i++) { /* the shape: anything else is ⊥ */
         mpz_t *x = b.x + 4 * i;
-        if (!b.ok[i] || !in_group(g, x[0]) || !in_range(g, x[1]) || !in_group(g, x[2]) || !in_range(g, x[3])) continue;
+        if (b.ok[i] && in_group(g, x[0]) && in_range(g, x[1]) && in_group(g, x[2]) && in_range(g, x[3])) idx[count++] = i;
+    }
+#if KHE_LANES
+    if (g->lanes.L && fits_rows(k[0], lane_rows(g)) && fits_rows(k[1], lane_rows(g)) && fits_rows(k[4], lane_rows(g)))
+        in_lanes = lanes_share(g, count);
+    dec_dh_lanes(g, &s, &b, k, idx, in_lanes, m, state);
+#endif
+    for (Py_ssize_t c = in_lanes; c < count; c++) {
+        Py_ssize_t i = idx[c];
+        mpz_t *x = b.x + 4 * i;
         shared_base_set(g, &sb, x[0]); /* the four exponentiations below share x0's squarings */
         shared_base_pow(g, &sb, s.a, x[0], k[0]);
         if (mpz_cmp(s.a, x[1]) != 0) {
@@ -972,11 +1379,73 @@ static PyObject *Group_dec_dh(Group *g, PyObject *args) {
     }
 done:
     if (m) { for (Py_ssize_t i = 0; i < b.n; i++) mpz_clear(m[i]); PyMem_Free(m); }
+    PyMem_Free(idx);
     PyMem_Free(state);
     batch_free(&b);
     mpz_clear_n(k, 5);
     shared_base_free(&sb);
     scratch_free(&s);
+    return out;
+}
+
+/* eval_many(items) -> [(x0, x1, ε, π̂, η)]: `eval` for each item of 12 integers (a prepared left
+ * operand and a verified right one); with the lanes, T1^δ of eight items at a time. */
+static PyObject *Group_eval_many(Group *g, PyObject *items) {
+    PyObject *fast = PySequence_Fast(items, "items must be a sequence of 12-integer sequences");
+    if (!fast) return NULL;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fast);
+    Scratch s;
+    if (!scratch_init(&s, g)) { Py_DECREF(fast); return NULL; }
+    mpz_t *v = PyMem_Malloc(sizeof(mpz_t) * 12 * (n ? n : 1)), *tag = PyMem_Malloc(sizeof(mpz_t) * (n ? n : 1));
+    PyObject *out = NULL;
+    Py_ssize_t inited = 0;
+    if (!v || !tag) { PyErr_NoMemory(); goto done; }
+    for (; inited < n; inited++) { for (int k = 0; k < 12; k++) mpz_init(v[12 * inited + k]); mpz_init(tag[inited]); }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *item = PySequence_Fast(PySequence_Fast_GET_ITEM(fast, i), "an Eval item must be a sequence of 12 integers");
+        if (!item) goto done;
+        int good = PySequence_Fast_GET_SIZE(item) == 12;
+        if (!good) PyErr_SetString(PyExc_ValueError, "an Eval item is 12 integers");
+        for (int k = 0; k < 12 && good; k++) good = get_mpz_arg(g, v[12 * i + k], PySequence_Fast_GET_ITEM(item, k), s.buf, "an Eval operand");
+        Py_DECREF(item);
+        if (!good) goto done;
+        mpz_t *x = v + 12 * i;
+        for (int k = 0; k < 4; k++) { mpz_mul(x[k], x[k], x[6 + k]); mpz_mod(x[k], x[k], g->p); }  /* x0, x1, ε, π̂ */
+        gamma_hash(g, &s, x[6], x[0], x[1], x[2], x[3]);                                       /* δ */
+        mpz_mul(x[4], x[4], x[10]); mpz_mod(x[4], x[4], g->p);                                 /* T0 */
+        mpz_mul(x[5], x[5], x[11]); mpz_mod(x[5], x[5], g->p);                                 /* T1 */
+    }
+    Py_ssize_t in_lanes = 0;
+#if KHE_LANES
+    if (g->lanes.L) in_lanes = lanes_share(g, n);
+    eval_lanes(g, &s, v, in_lanes, tag);
+#endif
+    for (Py_ssize_t i = in_lanes; i < n; i++) {
+        pow_var(g, tag[i], v[12 * i + 5], v[12 * i + 6]);
+        mpz_mul(tag[i], tag[i], v[12 * i + 4]); mpz_mod(tag[i], tag[i], g->p);
+    }
+    out = PyList_New(n);
+    if (!out) goto done;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        unsigned char eta[32];
+        f_hash(g, &s, eta, tag[i]);
+        PyObject *c = PyTuple_New(5);
+        if (!c) { Py_CLEAR(out); goto done; }
+        PyList_SET_ITEM(out, i, c);
+        for (int k = 0; k < 4; k++) {
+            PyObject *x = py_from_mpz(v[12 * i + k], s.buf, g->width);
+            if (!x) { Py_CLEAR(out); goto done; }
+            PyTuple_SET_ITEM(c, k, x);
+        }
+        PyObject *e = PyBytes_FromStringAndSize((const char *)eta, 32);
+        if (!e) { Py_CLEAR(out); goto done; }
+        PyTuple_SET_ITEM(c, 4, e);
+    }
+done:
+    for (Py_ssize_t i = 0; i < inited; i++) { for (int k = 0; k < 12; k++) mpz_clear(v[12 * i + k]); mpz_clear(tag[i]); }
+    PyMem_Free(v); PyMem_Free(tag);
+    scratch_free(&s);
+    Py_DECREF(fast);
     return out;
 }
 
@@ -1054,7 +1523,9 @@ static PyObject *kernel_sha256(PyObject *self, PyObject *arg) {
 }
 
 static PyObject *Group_get_width(Group *g, void *closure) { return PyLong_FromSize_t(g->width); }
-static PyObject *Group_get_arith(Group *g, void *closure) { return PyUnicode_FromString(g->mont.mulx ? "mulx" : "mpn"); }
+static PyObject *Group_get_arith(Group *g, void *closure) {
+    return PyUnicode_FromString(g->lanes.L ? "ifma" : g->mont.mulx ? "mulx" : "mpn");
+}
 
 static PyMethodDef Group_methods[] = {
     {"randomizers", (PyCFunction)Group_randomizers, METH_O, "randomizers(omegas) -> [(g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω, s̃1^ω)]"},
@@ -1062,6 +1533,7 @@ static PyMethodDef Group_methods[] = {
     {"enc", (PyCFunction)(void (*)(void))Group_enc, METH_FASTCALL, "enc(m, r0, r1, rs, rs_hat, rt0, omega) -> (ε, η)"},
     {"verify", (PyCFunction)Group_verify, METH_VARARGS, "verify(cts, k̃00, k̃01, k̃10, k̃11) -> [(T0, T1) or None]"},
     {"eval", (PyCFunction)(void (*)(void))Group_eval, METH_FASTCALL, "eval(prepared 6, right 6) -> ciphertext"},
+    {"eval_many", (PyCFunction)Group_eval_many, METH_O, "eval_many([(prepared 6, right 6)]) -> [ciphertext]"},
     {"dec_dh", (PyCFunction)Group_dec_dh, METH_VARARGS, "dec_dh(cts, α, κ̂, τ0, τ1, q−κ) -> [m, None or False]"},
     {"powmod_list", (PyCFunction)Group_powmod_list, METH_VARARGS, "powmod_list(xs, e) -> [x^e mod p]"},
     {"gamma", (PyCFunction)Group_gamma, METH_VARARGS, "gamma(x0, x1, ε, π̂) -> Γ mod q"},
@@ -1070,7 +1542,7 @@ static PyMethodDef Group_methods[] = {
 
 static PyGetSetDef Group_getset[] = {
     {"width", (getter)Group_get_width, NULL, "bytes per group element", NULL},
-    {"arith", (getter)Group_get_arith, NULL, "the Montgomery product in use: 'mulx' (2 to 4 limbs, BMI2+ADX) or 'mpn'", NULL},
+    {"arith", (getter)Group_get_arith, NULL, "the products in use: 'ifma' (batches on eight AVX-512 IFMA lanes, p of at most 258 bits; single products as 'mulx' where it applies), 'mulx' (2 to 4 limbs, BMI2+ADX) or 'mpn'", NULL},
     {NULL}};
 
 static PyTypeObject GroupType = {
@@ -1097,5 +1569,6 @@ PyMODINIT_FUNC PyInit__kernel(void) {
     if (PyModule_AddObject(m, "Group", (PyObject *)&GroupType) < 0) { Py_DECREF(&GroupType); Py_DECREF(m); return NULL; }
     PyModule_AddStringConstant(m, "GMP_VERSION", gmp_version);
     PyModule_AddIntConstant(m, "MULX", KHE_MULX && cpu_has_mulx_adx()); /* the MULX products can run here */
+    PyModule_AddIntConstant(m, "IFMA", KHE_LANES && cpu_has_ifma());     /* so can the eight IFMA lanes */
     return m;
 }

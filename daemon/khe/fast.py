@@ -219,6 +219,11 @@ class FastKHE:
         eta = self._f(prep.t0 * right.t0 % p * gmpy2.powmod(t1, delta, p) % p)
         return Ciphertext(x0, x1, eps, pi_hat, eta)
 
+    def eval_prepared_many(self, jobs: Sequence[tuple[Prepared, Verified]]) -> list[Ciphertext]:
+        """`eval_prepared` for each (prepared, right) pair, in order (the compiled kernel runs
+        them as one batch)."""
+        return [self.eval_prepared(prep, right) for prep, right in jobs]
+
     def eval_(self, left: Verified, right: Verified, rnd: Randomizer) -> Ciphertext:
         """Eval of two verified inputs (verification is `verify`; a failed one is ⊥ there)."""
         return self.eval_prepared(self.prepare(left, rnd), right)

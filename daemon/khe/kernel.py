@@ -13,10 +13,16 @@ equality test on both against the textbook oracle).  Two things differ in *how*:
 - numbers are Python ints (the C side converts them to its own GMP's numbers; gmpy2's wheels
   carry another GMP, and the two never share a number).
 
-Set ``KHE_STAGE_KERNEL=gmpy2`` to run the pure path on a machine that has the compiled one, and
-``KHE_STAGE_ARITH=mpn`` to keep the compiled kernel but give up its MULX products (keys of 65–256
-bits, two to four limbs, on x86-64 CPUs with BMI2 and ADX) for GMP's general mpn calls, e.g. to
-compare the two (`khe-stage bench-kernel` does that side by side).
+Set ``KHE_STAGE_KERNEL=gmpy2`` to run the pure path on a machine that has the compiled one.
+By default the compiled kernel uses the best products that apply:
+
+- batches (Dec, verification, Eval's tags) run eight ciphertexts at a time on AVX-512 IFMA lanes
+  (keys of at most 258 bits, CPUs with AVX512F and AVX512IFMA; `arith` "ifma");
+- single products use MULX/ADX (keys of 65–256 bits, two to four limbs, x86-64 with BMI2 and ADX;
+  "mulx"), else GMP's general mpn calls ("mpn").
+
+``KHE_STAGE_ARITH=mulx`` gives up the lanes and ``KHE_STAGE_ARITH=mpn`` both, e.g. to compare
+them (`khe-stage bench-kernel` does that side by side).
 """
 from __future__ import annotations
 
@@ -38,7 +44,8 @@ else:
     _WHY_NOT = ""
 
 FORCED_PURE = os.environ.get("KHE_STAGE_KERNEL", "").strip().lower() == "gmpy2"
-ARITH = "mpn" if os.environ.get("KHE_STAGE_ARITH", "").strip().lower() == "mpn" else "auto"
+ARITH = os.environ.get("KHE_STAGE_ARITH", "").strip().lower()
+ARITH = ARITH if ARITH in ("mpn", "mulx") else "auto"
 WINDOW_BITS = 8
 
 
@@ -54,9 +61,11 @@ def name(pure: bool | None = None) -> str:
         return f"gmpy2 ({_WHY_NOT})"
     if pure:
         return "gmpy2 (KHE_STAGE_KERNEL=gmpy2)"
-    if ARITH == "mpn":
-        return f"c-gmp {_kernel.GMP_VERSION} (KHE_STAGE_ARITH=mpn)"
-    return f"c-gmp {_kernel.GMP_VERSION}" + (" (MULX products at 65–256 bits)" if _kernel.MULX else "")
+    if ARITH != "auto":
+        return f"c-gmp {_kernel.GMP_VERSION} (KHE_STAGE_ARITH={ARITH})"
+    extras = (["MULX products at 65–256 bits"] if _kernel.MULX else []) + (
+        ["batches on eight AVX-512 IFMA lanes up to 258 bits"] if _kernel.IFMA else [])
+    return f"c-gmp {_kernel.GMP_VERSION}" + (f" ({'; '.join(extras)})" if extras else "")
 
 
 def make(pk: PublicKey, skh: HomomorphicKey | None = None, skd: DecryptionKey | None = None, pure: bool | None = None):
@@ -78,9 +87,12 @@ class KernelKHE(FastKHE):
         if _kernel is None:
             raise RuntimeError(name())
         super().__init__(pk, skh=skh, skd=skd)
-        self._group = _kernel.Group(pk.p, [pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1],
-                                    GAMMA_DOMAIN, F_DOMAIN, window, arith=ARITH)
-        self.arith = self._group.arith  # "mulx" or "mpn": the Montgomery product this key length gets
+        bases = [pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1]
+        try:
+            self._group = _kernel.Group(pk.p, bases, GAMMA_DOMAIN, F_DOMAIN, window, arith=ARITH)
+        except ValueError:  # KHE_STAGE_ARITH=mulx where the MULX product does not apply
+            self._group = _kernel.Group(pk.p, bases, GAMMA_DOMAIN, F_DOMAIN, window, arith="mpn")
+        self.arith = self._group.arith  # "ifma", "mulx" or "mpn": the products this key length gets
         self._p_int, self._q_int = int(pk.p), int(pk.q)
         if self._has_skh:
             self._kt_int = tuple(int(v) for v in self._kt)
@@ -130,6 +142,11 @@ class KernelKHE(FastKHE):
         c = right.c
         return Ciphertext(*self._group.eval(prep.x0, prep.x1, prep.eps, prep.pi_hat, prep.t0, prep.t1,
                                             c.x0, c.x1, c.eps, c.pi_hat, right.t0, right.t1))
+
+    def eval_prepared_many(self, jobs) -> list[Ciphertext]:
+        items = [(prep.x0, prep.x1, prep.eps, prep.pi_hat, prep.t0, prep.t1, right.c.x0, right.c.x1, right.c.eps, right.c.pi_hat,
+                  right.t0, right.t1) for prep, right in jobs]
+        return [Ciphertext(*c) for c in self._group.eval_many(items)]
 
     def dec_many(self, cts: Sequence) -> list:
         if not self._has_skd:
