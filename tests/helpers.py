@@ -50,8 +50,10 @@ def rows_of(path: Path) -> list[dict]:
     return list(csv.DictReader(open(path)))
 
 
-def virtual_loop(tmp: Path, keyset, script=None, request_script=None, log=True, driver_class=None, **sections):
+def virtual_loop(tmp: Path, keyset, script=None, request_script=None, log=True, driver_class=None, group_rows=None, **sections):
     """A PlantLoop on the simulated stage in virtual time, its controller in-process (LocalLink).
+    ``group_rows=False`` makes the controller answer the y column one row per part (scripts that
+    act on a single state row's part); by default it groups as the kernel in use makes it.
 
     Returns (loop, cyclelog, engine, clock).  Nothing here measures a duration: the clock moves
     only at the loop's absolute-deadline sleeps and at missed replies (to their deadline)."""
@@ -64,6 +66,8 @@ def virtual_loop(tmp: Path, keyset, script=None, request_script=None, log=True, 
     cfg = config.load(write_config(tmp, keyset=keyset, **sections))
     pk = keyfiles.load_public_key(cfg["keys"]["public"])
     engine = ControllerEngine(pk, keyfiles.load_homomorphic_key(cfg["keys"]["homomorphic"], pk), EncryptedMatrix.load(cfg["keys"]["enc_phi"], pk))
+    if group_rows is not None:
+        engine.group_rows = group_rows
     clock = VirtualClock(1000.0)
     link = LocalLink(engine, clock, script, request_script)
     driver = driver_class.from_config(cfg["driver"], clock=clock) if driver_class else None

@@ -221,7 +221,13 @@ def test_an_answer_by_column_sums_to_the_answer_by_row_and_to_the_oracle(paper_s
     want = {i: sum(PAPER_PHI[i][j] * xi[j] for j in cols) for i in rows}
     assert all(abs(plant.value(by_col[i]) - want[i]) < 1e-6 for i in rows)
     assert col_shapes == [(q, q == 5, sorted(rows), [1] * 6) for q in range(6)]  # all rows, one pair, per part
-    assert row_shapes == [(q, q == 5, [i], [6]) for q, i in enumerate(rows)]
+    if engine.group_rows:  # the IFMA kernel: u alone, then the other rows together
+        assert row_shapes == [(0, False, [5], [6]), (1, True, [0, 1, 2, 3, 4], [6] * 5)]
+    else:
+        assert row_shapes == [(q, q == 5, [i], [6]) for q, i in enumerate(rows)]
+    engine.group_rows = False
+    _, _, single = _sums_by(engine, plant, rows, cols, plant.encrypt_xi([xi[j] for j in cols]), False)
+    assert single == [(q, q == 5, [i], [6]) for q, i in enumerate(rows)]
 
 
 def test_by_column_a_falsified_xi_is_named_from_its_own_part_on(paper_setup):

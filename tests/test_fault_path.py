@@ -58,34 +58,39 @@ class RecordingDriver(SimDriver):
 
 
 def falsify(payload: bytes, pk, n_cols: int = 1) -> bytes:
-    """The same reply part with ε of its first ciphertext multiplied by 3 (Dec gives ⊥)."""
+    """The same reply part with ε of its first row's first θ = 2 ciphertext multiplied by 3 (Dec gives ⊥)."""
     part = protocol.unpack_part(payload, n_cols, pk.width)
-    (i, pairs), = part.rows.items()
+    pairs = next(iter(part.rows.values()))
     c = pairs[0][1]
     pairs[0] = (pairs[0][0], c._replace(eps=c.eps * 3 % pk.p))
     return protocol.pack_part(part.part, part.last, part.eval_bottoms, part.rows, pk.width)
 
 
-def prepared(tmp_path, keyset, script=None, request_script=None, **sections):
+def prepared(tmp_path, keyset, script=None, request_script=None, group_rows=False, **sections):
     """A virtual-time loop on a recording driver, its records kept in a sink: (loop, sink).
 
-    A script that needs the loop itself is attached afterwards (``loop.link.script = ...``)."""
+    The y column comes one row per part unless ``group_rows`` (scripts here name a part by the
+    row in it).  A script that needs the loop itself is attached afterwards
+    (``loop.link.script = ...``)."""
     sections.setdefault("reference", STEP)
-    loop, _, _, _ = virtual_loop(tmp_path, keyset, script, request_script, log=False, driver_class=RecordingDriver, **sections)
+    loop, _, _, _ = virtual_loop(tmp_path, keyset, script, request_script, log=False, driver_class=RecordingDriver,
+                                 group_rows=group_rows, **sections)
     sink = loop.cyclelog = Records()
     return loop, sink
 
 
-def virtual(tmp_path, keyset, script=None, request_script=None, seconds=1.0, **sections):
-    loop, sink = prepared(tmp_path, keyset, script, request_script, **sections)
+def virtual(tmp_path, keyset, script=None, request_script=None, seconds=1.0, group_rows=False, **sections):
+    loop, sink = prepared(tmp_path, keyset, script, request_script, group_rows, **sections)
     summary = run_virtual(loop, None, seconds)
     return loop, sink, summary
 
 
 # ---- 0 A at the instant a fault is known -------------------------------------------------------
-def test_withheld_state_rows_zero_exactly_at_the_state_deadline(tmp_path, keyset):
+@pytest.mark.parametrize("group_rows", [False, True], ids=["one row per part", "state rows in one part"])
+def test_withheld_state_rows_zero_exactly_at_the_state_deadline(tmp_path, keyset, group_rows):
     K = 50
-    loop, sink, _ = virtual(tmp_path, keyset, script=lambda seq, part, p: None if seq == y_seq(K) and part > 0 else p)
+    loop, sink, _ = virtual(tmp_path, keyset, script=lambda seq, part, p: None if seq == y_seq(K) and part > 0 else p,
+                            group_rows=group_rows)
     rec = sink.by_k()[K]
     assert rec.first_write_a != 0.0  # the u row came in time and was actuated ...
     assert (rec.fault.kind, rec.fault.phase) == (FaultKind.TIMEOUT, Phase.STATE_ROWS)
@@ -120,6 +125,31 @@ def test_bottom_in_a_state_row_zeroes_before_the_rest_of_the_reply_is_read(tmp_p
     assert rec.fault.components == (Component(1, 7, 2, "dec"),)  # row 1 (the first state row), the y column
     assert seen["current when part 2 was read"] == 0.0  # zeroed as soon as the ⊥ was found
     assert rec.u_a == 0.0 and not sink.by_k()[K + 1].faults  # and resumed on the next reply
+
+
+def test_bottom_in_the_grouped_state_rows_zeroes_at_once(tmp_path, keyset):
+    # Where the controller sends the state rows together (the IFMA kernel), a ⊥ in that one part
+    # zeroes the current the moment it is decrypted, and the loop resumes.
+    K = 50
+    loop, sink = prepared(tmp_path, keyset, group_rows=True)
+    parts = []
+
+    def script(seq, part, payload):
+        if seq == y_seq(K):
+            parts.append(sorted(protocol.unpack_part(payload, 1, loop.crypto.pk.width).rows))
+            if part == 1:
+                return falsify(payload, loop.crypto.pk)
+        return payload
+
+    loop.link.script = script
+    run_virtual(loop, None, 1.0)
+    rec = sink.by_k()[K]
+    assert parts == [[5], [0, 1, 2, 3, 4]]  # u alone, then the state rows together
+    assert rec.first_write_a != 0.0
+    assert (rec.fault.kind, rec.fault.phase) == (FaultKind.BOTTOM, Phase.STATE_ROWS)
+    assert rec.fault.components == (Component(1, 7, 2, "dec"),)
+    assert rec.zero_write_at == pytest.approx(rec.fault.known_at, abs=1e-12) and rec.u_a == 0.0
+    assert not sink.by_k()[K + 1].faults
 
 
 @pytest.mark.parametrize("exc, kind", [(ControllerUnavailable("controller closed the connection"), FaultKind.LOST),
@@ -421,6 +451,7 @@ def test_scripted_faults_after_the_u_row_on_a_real_socket(tmp_path, keyset):
     cfg = config.load(write_config(tmp_path, keyset=keyset, reference=STEP, daemon={"reconnect_initial_s": 0.01}))
     pk = keyfiles.load_public_key(cfg["keys"]["public"])
     engine = ControllerEngine(pk, keyfiles.load_homomorphic_key(cfg["keys"]["homomorphic"], pk), EncryptedMatrix.load(cfg["keys"]["enc_phi"], pk))
+    engine.group_rows = False  # the script acts on single rows' parts
     script = {40: "withhold", 55: "delay", 70: "error", 85: "bottom", 100: "close"}
     ctx = multiprocessing.get_context("fork")
     current = ctx.Value("d", 0.0, lock=False)

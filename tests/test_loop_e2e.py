@@ -185,9 +185,11 @@ def test_garbage_oversized_truncated_and_out_of_sequence_frames(tmp_path, keyset
         part = protocol.unpack_part(payload, 1, pk.width)
         assert ftype == protocol.EVAL_PART and seq == 7 and list(part.rows) == [5] and not part.eval_bottoms
         assert plant.dec_plus(part.rows, [6]).ok
-        for row in range(5):  # then one part per state row, the last one flagged
+        state_rows = []  # then the state rows in order, one per part or (IFMA kernel) together, the last part flagged
+        while not part.last:
             part = protocol.unpack_part(protocol.read_frame(s, 1 << 20)[2], 1, pk.width)
-            assert list(part.rows) == [row] and part.last == (row == 4)
+            state_rows += list(part.rows)
+        assert state_rows == [0, 1, 2, 3, 4]
         # ... and refuses a replayed (out-of-sequence) request
         s.sendall(protocol.frame(protocol.EVAL, 7, req))
         _expect_error(s, protocol.E_SEQUENCE)

@@ -71,10 +71,14 @@ def main(args) -> int:
                 seq += 1
                 t0 = time.perf_counter()
                 client.send_eval(seq, rows, [design.y_column], enc, pk.width)
-                for part_no in range(m):
-                    client.read_part(seq, time.monotonic() + 1.0, 1, pk.width)
+                part_no = 0
+                while True:  # u alone first, then the other rows in one or more parts
+                    part = client.read_part(seq, time.monotonic() + 1.0, 1, pk.width)
                     if part_no == 0:
                         times[name]["u_row_ms"].append(1e3 * (time.perf_counter() - t0))
+                    part_no += 1
+                    if part.last:
+                        break
                 times[name]["all_parts_ms"].append(1e3 * (time.perf_counter() - t0))
                 time.sleep(0.002)
     finally:

@@ -226,8 +226,8 @@ class ControllerServer:
             self.attack.apply(self.engine, cycle)
         w = self.pk.width
         bottoms = []
-        # One part per row (or column), in the plant's order: the plant decrypts one part while
-        # the next is evaluated here, and actuates as soon as the first (u) row is in.
+        # Part by part in the plant's order (rows: u alone first; columns: one each): the plant
+        # decrypts one part while the next is evaluated here, and actuates as soon as u is in.
         for part, last, bottoms, out, forced in self.engine.answer(rows, cols, enc_xi, self.compute_anyway, by_column=by_column):
             if forced:  # EXPERIMENT ONLY (detection ignored): the refused products, in a frame of their own
                 conn.sendall(protocol.frame(protocol.UNCHECKED, seq, protocol.pack_unchecked(rows[part], forced, w)))

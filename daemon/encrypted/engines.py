@@ -34,6 +34,9 @@ class ControllerEngine:
         self.m, self.n = enc_phi.shape
         self._verified = [[[None, None] for _ in range(self.n)] for _ in range(self.m)]
         self._prepared: list = [[[None, None] for _ in range(self.n)] for _ in range(self.m)]
+        # By row, the rows after the first go together in one part where the kernel batches
+        # (`_row_parts`); False keeps one row per part (experiments that script single rows).
+        self.group_rows = self.khe.batch_width > 1
 
     def verified_phi(self, i: int, j: int, t: int):
         """Verified(Enc(Φ̄_ij^θ)) or ⊥, re-verifying only if the component's bytes changed."""
@@ -104,9 +107,10 @@ class ControllerEngine:
 
         By row, ``eval_bottoms`` lists every component (i, j, θ), 1-based, of the requested
         columns and *all* rows for which Eval returns ⊥; it goes into every part, so the plant
-        knows of any ⊥ before it actuates.  By column, each column's ξ is verified just before its
-        products (the first part waits for one column's verification, not all), and the list
-        covers the columns sent so far.  ``compute_anyway(engine, out, cols, enc_xi)`` is the
+        knows of any ⊥ before it actuates; the rows go one per part, or u alone and the rest
+        together (`_row_parts`).  By column, the columns' ξ are verified a group at a time just
+        before the group's first products (the first part waits for one group's verification,
+        not all), and the list covers the columns sent so far.  ``compute_anyway(engine, out, cols, enc_xi)`` is the
         experiment-only hook (tools/unchecked.py) that computes refused products for 'detection
         ignored' runs; those runs ask by row."""
         if by_column:
@@ -122,15 +126,31 @@ class ControllerEngine:
             for t in range(2)
             if vxi[q][t] is BOTTOM or self.verified_phi(i, j, t) is BOTTOM
         ]
-        for part, i in enumerate(rows):
-            out = {i: self.evaluate_row(i, vxi, cols)}
+        groups = self._row_parts(rows, may_group=compute_anyway is None)
+        for part, group in enumerate(groups):
+            out = self.evaluate(group, vxi, cols)
             forced = compute_anyway(self, out, cols, enc_xi) if (bottoms and compute_anyway is not None) else None
-            yield part, part == len(rows) - 1, bottoms, out, forced
+            yield part, part == len(groups) - 1, bottoms, out, forced
+
+    def _row_parts(self, rows: list[int], may_group: bool) -> list[list[int]]:
+        """The rows of each part, by row: the first requested row (u) always alone, so that the
+        plant actuates as soon as it can; with `group_rows` (where the kernel batches: the IFMA
+        lanes) the other rows together in one part, whose products then fill the lanes on both
+        sides instead of paying a part's round trip each (the unchecked experiment keeps one row
+        per part: its UNCHECKED frames name one row)."""
+        if not may_group or not self.group_rows or len(rows) <= 2:
+            return [[i] for i in rows]
+        return [rows[:1], rows[1:]]
 
     def _answer_by_column(self, rows: list[int], cols: list[int], enc_xi):
-        bottoms = []
-        for part, (j, pair) in enumerate(zip(cols, enc_xi)):
-            vx = self.verify_xi([pair])
+        # Columns are verified a group at a time, just before the first of them is evaluated:
+        # one column's two ciphertexts on a scalar kernel, a vector's worth on the lanes.
+        per = max(1, self.khe.batch_width // 2)
+        bottoms, vxi = [], []
+        for part, j in enumerate(cols):
+            if part == len(vxi):
+                vxi += self.verify_xi(enc_xi[part : part + per])
+            vx = vxi[part : part + 1]
             bottoms = bottoms + [(i + 1, j + 1, t + 1) for i in range(self.m) for t in range(2)
                                  if vx[0][t] is BOTTOM or self.verified_phi(i, j, t) is BOTTOM]
             out = self.evaluate(rows, vx, [j])

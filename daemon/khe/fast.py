@@ -80,6 +80,8 @@ class Prepared(NamedTuple):
 class FastKHE:
     """Enc / Eval / Dec of one key set.  Give ``skh`` for Eval, ``skd`` for Dec (it implies skh)."""
 
+    batch_width = 1  # ciphertexts a batched call computes at once (the IFMA lanes: 8)
+
     def __init__(self, pk: PublicKey, skh: HomomorphicKey | None = None, skd: DecryptionKey | None = None):
         self.pk = pk
         self.p = mpz(pk.p)

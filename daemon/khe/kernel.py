@@ -93,6 +93,7 @@ class KernelKHE(FastKHE):
         except ValueError:  # KHE_STAGE_ARITH=mulx where the MULX product does not apply
             self._group = _kernel.Group(pk.p, bases, GAMMA_DOMAIN, F_DOMAIN, window, arith="mpn")
         self.arith = self._group.arith  # "ifma", "mulx" or "mpn": the products this key length gets
+        self.batch_width = 8 if self.arith == "ifma" else 1
         self._p_int, self._q_int = int(pk.p), int(pk.q)
         if self._has_skh:
             self._kt_int = tuple(int(v) for v in self._kt)

@@ -40,14 +40,15 @@ Frame types and payloads:
          0 or 1 (else ERROR 1).  seq must be larger than every earlier EVAL's seq on this
          connection.  (The plant sends the columns it knows before sampling, x̌(t) and r(t),
          ahead of time, by column, and only y(t) at the sampling instant, by row; see plant/loop.)
-    0x82 EVAL_PART     controller → plant, one per requested row (order 0) or column (order 1),
-         in the requested order
+    0x82 EVAL_PART     controller → plant: order 0, the requested rows in the requested order,
+         one or more per part (the first part carries the first row alone; the controller may
+         put the rest together); order 1, one part per requested column, in the requested order
          u8 part, u8 last (1 on the final part), u16 e, then e entries (u8 i, u8 j, u8 θ) (1-based):
          the components for which Eval returned ⊥ — order 0: in the request's columns and all
          rows (repeated in each part, so the plant knows of any ⊥ before it actuates); order 1:
          in all rows and the columns of this part and the parts before it;
          u8 r, then r rows: u8 row index, then that row's pairs of entries, each u8 status +
-         ciphertext — order 0: one row, the request's c columns in its order; order 1: every
+         ciphertext — order 0: each row, the request's c columns in its order; order 1: every
          requested row in the requested order, each with one pair, column cols[part]
          (status 0 = valid, 1 = ⊥ from Eval, with an all-zero ciphertext; any other status is
          malformed).  Parts count from 0 (rows 0-based, ⊥ entries 1-based).
