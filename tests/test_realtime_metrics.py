@@ -130,3 +130,15 @@ def test_fifo_where_allowed_else_a_clear_fall_back(caplog):
         elif fifo == "False":  # refused: a warning saying so, and the wait mode it falls back to
             assert spin == "True" and "fell back" in r.stderr and "spinning waits" in r.stderr
     assert not realtime.spins({"wait": "block", "cpus": [0]})
+
+
+def test_host_steal_is_read_from_proc_stat(tmp_path):
+    stat = tmp_path / "stat"
+    hz = os.sysconf("SC_CLK_TCK")
+    stat.write_text(f"cpu  10 0 20 30 0 0 0 {3 * hz} 0 0\ncpu0 5 0 10 15 0 0 0 0 0 0\n")
+    assert realtime.host_steal_s(str(stat)) == pytest.approx(3.0)
+    stat.write_text("intr 1 2 3\n")
+    assert realtime.host_steal_s(str(stat)) is None
+    assert realtime.host_steal_s(str(tmp_path / "missing")) is None
+    here = realtime.host_steal_s()
+    assert here is None or here >= 0.0

@@ -266,7 +266,7 @@ def main(args) -> int:
         log.info("%s holds an earlier run; this one goes to %s (--force replaces it instead)", args.out, out)
     summary = run(cfg, out, args.duration, args.attack, args.mitm)
     keep = ("rho", "cycles", "deadline_misses", "deadline_miss_fraction", "zeroed_cycles", "zeroed_by_reason", "saturated_cycles",
-            "fault_to_zero_ms", "latency_ms", "cycle_ms", "realtime")
+            "fault_to_zero_ms", "latency_ms", "cycle_ms", "realtime", "host_steal_fraction")
     print(json.dumps({k: summary.get(k) for k in keep} | {"detections": len(summary["detections"])}, indent=1))
     print(f"log: {out / 'log.csv'}  summary: {out / 'summary.json'}")
     print(verdict.one_line(summary), file=sys.stdout if summary["verdict"] == "ok" else sys.stderr)

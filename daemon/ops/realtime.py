@@ -23,6 +23,21 @@ class RealtimeRefused(UserError):
     pass
 
 
+def host_steal_s(stat_path: str = "/proc/stat") -> float | None:
+    """Seconds of CPU time the hypervisor ran something else while this machine's CPUs were
+    runnable (the "steal" column of /proc/stat, all CPUs together); None where it is not
+    reported (bare metal reports 0).  A run's difference of two readings says how quiet the host
+    was: on a shared VM a late period is as often the host's doing as the loop's."""
+    try:
+        with open(stat_path) as f:
+            fields = f.readline().split()
+        if fields[0] != "cpu" or len(fields) < 9:
+            return None
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 @dataclass(frozen=True)
 class RealtimeState:
     """What `apply` achieved: the settings refused, whether SCHED_FIFO took, how to wait."""

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import signal
 
 import numpy as np
@@ -228,6 +229,7 @@ class PlantLoop:
         self.stopped_by: str | None = None
         self._interrupted: str | None = None  # what stopped the schedule before its last cycle
         self._link_up_at_end: bool | None = None
+        self._host_steal: tuple | None = None  # (seconds stolen, CPU-seconds of the run) on a real clock
         self.first_cycle = 0  # k0 of the current connection
         self.pre: Exchange | None = None
 
@@ -564,7 +566,14 @@ class PlantLoop:
                 pass  # not the main thread (a test driving the loop from a worker): no signals
             self._activate(connect_timeout_s)
             realtime.freeze_gc(rt["gc_freeze"])  # its full collection must not eat into cycle 0
-            self._schedule(int(round(duration_s / self.Ts)))
+            real_time = isinstance(self.clock, realtime.MonotonicClock)
+            steal0, t0 = realtime.host_steal_s() if real_time else None, self.now()
+            try:
+                self._schedule(int(round(duration_s / self.Ts)))
+            finally:
+                steal1 = realtime.host_steal_s() if real_time else None
+                if steal0 is not None and steal1 is not None:
+                    self._host_steal = (steal1 - steal0, max(1e-9, self.now() - t0) * (os.cpu_count() or 1))
         finally:
             try:
                 self.driver.write_current_a(0.0)
@@ -635,8 +644,11 @@ class PlantLoop:
     def summary(self, rt_state=None, **extra) -> dict:
         """The run's summary (plant/stats.py) with its verdict (plant/verdict.py)."""
         rt = {"fifo": rt_state.fifo, "wait": rt_state.wait, "refused": list(rt_state.refused)} if rt_state else None
+        steal = {}
+        if self._host_steal is not None:  # how quiet the host was (realtime.host_steal_s)
+            steal = {"host_steal_s": self._host_steal[0], "host_steal_fraction": self._host_steal[0] / self._host_steal[1]}
         s = self.stats.summary(extra={"realtime": rt, "key_bits": self.crypto.pk.bits, "controller": self.design.kind,
-                                      "interrupted": self._interrupted, "link_up_at_end": self._link_up_at_end, **extra})
+                                      "interrupted": self._interrupted, "link_up_at_end": self._link_up_at_end, **steal, **extra})
         return verdict.judge(s, self.cfg)
 
 
