@@ -8,7 +8,10 @@
  *     loop wait for it back.  Releasing it made no measurable difference here either way;
  *   - SHA-256 (for Γ and f) runs here, on the same fixed-width big-endian bytes;
  *   - the six public bases g0, g1, s, ŝ, s̃0, s̃1 have fixed-base tables, so g^ω costs about
- *     ⌈|q|/w⌉ multiplications instead of a full exponentiation.
+ *     ⌈|q|/w⌉ multiplications instead of a full exponentiation;
+ *   - where the CPU allows, single products use MULX/ADX and batches (Dec, verify, eval_many)
+ *     run eight ciphertexts at a time on AVX-512 IFMA lanes; `arith` says which, and
+ *     `Group(arith="mpn")` turns both off so that tests can prove the paths equal.
  *
  * Numbers cross the boundary as Python ints (never as gmpy2 objects: gmpy2's wheels carry their
  * own GMP, and two GMPs must never share one number).  This file links the system's libgmp.
