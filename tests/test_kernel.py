@@ -257,12 +257,16 @@ def test_decs_shared_squaring_chain_gives_pows_results(groups_by_length, data):
     assert wrong is False  # not a DH pair under α: the caller's general path
 
 
-def _cpu_has_mulx_adx() -> bool:
+def _cpu_flags() -> set:
+    """The CPU's feature flags as /proc/cpuinfo lists them (empty where it does not)."""
     try:
-        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")).split()
+        return set(next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")).split())
     except (OSError, StopIteration):
-        return False
-    return "bmi2" in flags and "adx" in flags
+        return set()
+
+
+def _cpu_has_mulx_adx() -> bool:
+    return {"bmi2", "adx"} <= _cpu_flags()
 
 
 @needs_kernel
@@ -278,11 +282,7 @@ def test_the_mulx_product_runs_wherever_the_cpu_has_it():
 
 
 def _cpu_has_ifma() -> bool:
-    try:
-        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")).split()
-    except (OSError, StopIteration):
-        return False
-    return "avx512f" in flags and "avx512ifma" in flags
+    return {"avx512f", "avx512ifma"} <= _cpu_flags()
 
 
 @needs_kernel
