@@ -585,8 +585,9 @@ static void f_hash(Group *g, Scratch *s, unsigned char out[32], const mpz_t z) {
  * through a product with 1, which lands below p.  Operand scanning as in the scalar CIOS product:
  * for each limb b_i, X += a·b_i, y = X_0·k0 mod 2^52, X += y·p, X >>= 52 — the accumulators are
  * 64-bit lanes, so carries wait until the end (at most 4L + 1 52-bit terms meet in one lane).
- * Measured beside the 4-limb MULX product (dependent chains): ~5 ns against ~20–35 ns per product
- * at 200 bits (`khe-stage bench-kernel`, "lanes" against "mulx").  Used where the CPU has AVX512F
+ * Measured beside the 4-limb MULX product (dependent chains, a C microbenchmark): ~5 ns against
+ * ~20–35 ns per product at 200 bits; per operation `khe-stage bench-kernel` ("ifma" against
+ * "mulx": 2.17× on Dec, 2.42× on verify, 1.70× on a part's Evals).  Used where the CPU has AVX512F
  * and AVX512IFMA and the OS saves the ZMM state (CPUID leaves 1 and 7, XGETBV); `arith="mulx"` or
  * `"mpn"` turns it off, so tests prove the paths equal. */
 #if KHE_LANES
