@@ -34,6 +34,16 @@ def test_each_reason_and_a_clean_run():
     assert one.startswith("verdict: invalid: 50 of 1000 periods missed") and "stopped by SIGINT" in one
 
 
+def test_missed_periods_name_the_hosts_stolen_time_without_being_excused_by_it():
+    run = {"cycles": 1000, "skipped_periods": 0, "deadline_misses": 104, "link_up_at_end": True, "host_steal_fraction": 0.109}
+    s = verdict.judge(dict(run), CFG)
+    assert s["verdict"] == "invalid"  # the run is still not to be trusted ...
+    assert "the host took 10.9 % of the CPU time (host_steal_fraction)" in verdict.one_line(s)  # ... and the operator learns why
+    quiet = verdict.judge(dict(run, host_steal_fraction=0.0005), CFG)
+    assert quiet["verdict"] == "invalid" and "host" not in verdict.one_line(quiet)  # below 0.2 %: nothing to say
+    assert verdict.judge(dict(run, deadline_misses=3), CFG)["verdict"] == "ok"
+
+
 def test_misses_inside_a_fault_window_asked_for_do_not_count():
     s = {"cycles": 1000, "skipped_periods": 0, "deadline_misses": 40, "deadline_misses_by_design": 35, "periods_by_design": 40}
     assert reasons(s) == []  # 5 of 960 outside the window

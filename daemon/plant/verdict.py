@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 EXIT_INVALID = 3  # a command's status for a run that completed with verdict 'invalid' (2: a refused config)
 BY_DESIGN_MARGIN_S = 0.05  # after a fault window the loop needs a few periods to be whole again
+STEAL_WORTH_NAMING = 0.002  # on this project's 2-CPU VM every run above ~0.3 % missed periods
 
 
 class Reason(enum.Enum):
@@ -51,7 +52,8 @@ def reasons_of(summary: dict, max_miss_fraction: float, judge_interruption: bool
         out.append(VerdictReason(Reason.MISSED_PERIODS,
                                  f"{counted} of {judged} periods missed a deadline ({100 * counted / judged:.2f} %, limit "
                                  f"{100 * max_miss_fraction:g} %: daemon.verdict.max_miss_fraction)"
-                                 + (f"; {by_design} more in fault windows asked for" if by_design else "")))
+                                 + (f"; {by_design} more in fault windows asked for" if by_design else "")
+                                 + _steal_note(summary)))
     if summary.get("link_up_at_end") is False:
         out.append(VerdictReason(Reason.CONTROLLER_LOST, "the controller link was down when the run ended"))
     rc = summary.get("controller_exit_code")
@@ -63,6 +65,15 @@ def reasons_of(summary: dict, max_miss_fraction: float, judge_interruption: bool
         error = summary.get("error")
         out.append(VerdictReason(Reason.FAILED, f"the run failed{': ' + error if error else ''}"))
     return out
+
+
+def _steal_note(summary: dict) -> str:
+    """Where the hypervisor took a noticeable share of the CPUs during the run, say so: on a
+    shared VM that, not the loop, is the usual cause of missed periods (it judges nothing)."""
+    steal = summary.get("host_steal_fraction")
+    if steal is None or steal < STEAL_WORTH_NAMING:
+        return ""
+    return f"; meanwhile the host took {100 * steal:.1f} % of the CPU time (host_steal_fraction)"
 
 
 def judge(summary: dict, cfg: dict, judge_interruption: bool = True) -> dict:
