@@ -265,35 +265,47 @@ def _cpu_flags() -> set:
         return set()
 
 
-def _cpu_has_mulx_adx() -> bool:
-    return {"bmi2", "adx"} <= _cpu_flags()
-
-
 @needs_kernel
-def test_the_mulx_product_runs_wherever_the_cpu_has_it():
-    # So that its equality tests below never skip silently on an x86-64 CI machine.
-    if _cpu_has_mulx_adx() and os.uname().machine == "x86_64":
-        assert kernel._kernel.MULX == 1
-    if not kernel._kernel.MULX:
-        with pytest.raises(ValueError, match="BMI2 and ADX"):
-            kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="mulx")
+@pytest.mark.parametrize("flags, constant, arith, refusal", [({"bmi2", "adx"}, "MULX", "mulx", "BMI2 and ADX"),
+                                                             ({"avx512f", "avx512ifma"}, "IFMA", "ifma", "AVX512IFMA")])
+def test_each_fast_product_runs_wherever_the_cpu_has_it(flags, constant, arith, refusal):
+    # So that their equality tests below never skip silently on an x86-64 CI machine.
+    if flags <= _cpu_flags() and os.uname().machine == "x86_64":
+        assert getattr(kernel._kernel, constant) == 1
+    p = 2**255 - 19  # four 64-bit limbs, five 52-bit ones: both products apply
+    if getattr(kernel._kernel, constant):
+        assert kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith=arith).arith == arith
     else:
-        assert kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="mulx").arith == "mulx"
-
-
-def _cpu_has_ifma() -> bool:
-    return {"avx512f", "avx512ifma"} <= _cpu_flags()
+        with pytest.raises(ValueError, match=refusal):
+            kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith=arith)
 
 
 @needs_kernel
-def test_the_ifma_lanes_run_wherever_the_cpu_has_them():
-    # So that the lanes' equality tests below never skip silently on an x86-64 CI machine.
-    if _cpu_has_ifma() and os.uname().machine == "x86_64":
-        assert kernel._kernel.IFMA == 1
+def test_the_default_is_the_fastest_product_and_the_lanes_end_at_258_bits():
     default = kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8).arith
     assert default == ("ifma" if kernel._kernel.IFMA else "mulx" if kernel._kernel.MULX else "mpn")
     with pytest.raises(ValueError, match="at most 258 bits"):  # five 52-bit limbs with 4p < 2^260
         kernel._kernel.Group(2**258 + 1, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="ifma")  # 259 bits
+
+
+def _groups_on(moduli, ariths) -> list:
+    """(p, bases, {arith: Group}) for each modulus, with six squares as bases (in G for any odd prime p)."""
+    out = []
+    for p in moduli:
+        bases = [pow(3 + k, 2, p) for k in range(6)]
+        out.append((p, bases, {a: kernel._kernel.Group(p, bases, GAMMA_DOMAIN, F_DOMAIN, 4, arith=a) for a in ariths}))
+    return out
+
+
+def _draw_group(data, fixture):
+    """One of a fixture's (p, bases, groups), drawn, with strategies for elements of G (the
+    squares of 1 … p − 1, the extremes among them) and for exponents below q (0, 1, digit
+    boundaries and q − 1 among them)."""
+    p, bases, groups = data.draw(st.sampled_from(fixture))
+    q = (p - 1) // 2
+    element = st.one_of(st.integers(1, p - 1), st.sampled_from([1, 2, p - 2, p - 1])).map(lambda v: pow(v, 2, p))
+    exponent = st.one_of(st.integers(0, q - 1), st.sampled_from([0, 1, 2, 15, 16, 17, q - 2, q - 1]))
+    return p, q, bases, groups, element, exponent
 
 
 @pytest.fixture(scope="module")
@@ -306,12 +318,7 @@ def four_limb_groups():
     moduli = [int(gmpy2.next_prime(2**64)), T.gen(120)[0].p, int(gmpy2.prev_prime(2**127)), int(gmpy2.prev_prime(2**128)),
               int(gmpy2.next_prime(2**128)), T.gen(160)[0].p, int(gmpy2.prev_prime(2**191)), int(gmpy2.prev_prime(2**192)),
               int(gmpy2.next_prime(2**192)), T.gen(200)[0].p, int(gmpy2.prev_prime(2**255)), int(gmpy2.prev_prime(2**256))]
-    out = []
-    for p in moduli:
-        bases = [pow(3 + k, 2, p) for k in range(6)]  # squares: in G for any odd prime p
-        arith = ("mpn", "mulx") if kernel._kernel.MULX else ("mpn",)
-        out.append((p, bases, {a: kernel._kernel.Group(p, bases, GAMMA_DOMAIN, F_DOMAIN, 4, arith=a) for a in arith}))
-    return out
+    return _groups_on(moduli, ("mpn", "mulx") if kernel._kernel.MULX else ("mpn",))
 
 
 @pytest.fixture(scope="module")
@@ -325,20 +332,12 @@ def lane_groups():
     for L in range(2, 6):
         moduli += [int(gmpy2.next_prime(2 ** (52 * (L - 1) - 2))), int(gmpy2.prev_prime(2 ** (52 * L - 2)))]
     moduli += [T.gen(120)[0].p, T.gen(160)[0].p, T.gen(200)[0].p]
-    out = []
-    for p in moduli:
-        bases = [pow(3 + k, 2, p) for k in range(6)]
-        groups = {"mpn": kernel._kernel.Group(p, bases, GAMMA_DOMAIN, F_DOMAIN, 4, arith="mpn")}
-        if kernel._kernel.IFMA:
-            groups["ifma"] = kernel._kernel.Group(p, bases, GAMMA_DOMAIN, F_DOMAIN, 4, arith="ifma")
-        out.append((p, bases, groups))
-    return out
+    return _groups_on(moduli, ("mpn", "ifma") if kernel._kernel.IFMA else ("mpn",))
 
 
 @needs_kernel
 def test_lane_groups_use_the_lanes(lane_groups):
-    for _p, _bases, groups in lane_groups:
-        assert {a: g.arith for a, g in groups.items()} == {a: a for a in groups}
+    assert all(g.arith == a for _p, _bases, groups in lane_groups for a, g in groups.items())
 
 
 @needs_kernel
@@ -348,10 +347,7 @@ def test_batches_on_the_lanes_equal_pow_and_the_scalar_path(lane_groups, data):
     # Batches of 1 to 19 (whole and part-filled vectors of eight), every lane with its own base and
     # δ, some ciphertexts falsified in each way Dec and verify tell apart: each result against
     # Python's pow, and the lanes' whole answer equal to the scalar path's.
-    p, _bases, groups = data.draw(st.sampled_from(lane_groups))
-    q = (p - 1) // 2
-    element = st.one_of(st.integers(1, p - 1), st.sampled_from([1, 2, p - 2, p - 1])).map(lambda v: pow(v, 2, p))
-    exponent = st.one_of(st.integers(0, q - 1), st.sampled_from([0, 1, 15, 16, q - 1]))
+    p, q, _bases, groups, element, exponent = _draw_group(data, lane_groups)
     alpha, kappa_hat, tau0, tau1, kappa_inv = (data.draw(exponent) for _ in range(5))
     kt = [data.draw(exponent) for _ in range(4)]
     n = data.draw(st.integers(1, 19))
@@ -420,10 +416,7 @@ def test_four_limb_groups_use_the_product_asked_for(four_limb_groups):
 def test_every_operation_at_2_to_4_limbs_equals_pow_with_either_product(four_limb_groups, data):
     # Fixed-base powers (randomizers, Enc), the shared chain (Dec), the two chains of verify and
     # the windowed power of Eval, each against Python's pow, on both Montgomery products.
-    p, bases, groups = data.draw(st.sampled_from(four_limb_groups))
-    q = (p - 1) // 2
-    element = st.integers(1, p - 1).map(lambda v: pow(v, 2, p))
-    exponent = st.one_of(st.integers(0, q - 1), st.sampled_from([0, 1, 2, 15, 16, 17, q - 2, q - 1]))
+    p, q, bases, groups, element, exponent = _draw_group(data, four_limb_groups)
     e, x0, eps = data.draw(exponent), data.draw(element), data.draw(element)
     k = data.draw(st.sampled_from([0, 5]))
     alpha, kappa_hat, tau0, tau1, kappa_inv = (data.draw(exponent) for _ in range(5))

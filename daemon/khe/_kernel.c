@@ -1280,6 +1280,21 @@ done:
     return out;
 }
 
+/* (x0, x1, ε, π̂, η) as Python ints and 32 bytes, or NULL with an exception set */
+static PyObject *ciphertext_tuple(Group *g, Scratch *s, mpz_t *x, const unsigned char eta[32]) {
+    PyObject *c = PyTuple_New(5);
+    if (!c) return NULL;
+    for (int k = 0; k < 4; k++) {
+        PyObject *v = py_from_mpz(x[k], s->buf, g->width);
+        if (!v) { Py_DECREF(c); return NULL; }
+        PyTuple_SET_ITEM(c, k, v);
+    }
+    PyObject *e = PyBytes_FromStringAndSize((const char *)eta, 32);
+    if (!e) { Py_DECREF(c); return NULL; }
+    PyTuple_SET_ITEM(c, 4, e);
+    return c;
+}
+
 /* eval(px0, px1, pε, pπ̂, pT0, pT1, cx0, cx1, cε, cπ̂, cT0, cT1) -> (x0, x1, ε, π̂, η): the online half of
  * Eval for a prepared left operand (p…) and a verified right one (c…, with its tag bases). */
 static PyObject *Group_eval(Group *g, PyObject *const *args, Py_ssize_t nargs) {
@@ -1297,16 +1312,7 @@ static PyObject *Group_eval(Group *g, PyObject *const *args, Py_ssize_t nargs) {
     mpz_mul(s.c, s.c, v[10]); mpz_mod(s.c, s.c, g->p);    /* T0 T1^δ */
     unsigned char eta[32];
     f_hash(g, &s, eta, s.c);
-    out = PyTuple_New(5);
-    if (!out) goto done;
-    for (int k = 0; k < 4; k++) {
-        PyObject *x = py_from_mpz(v[k], s.buf, g->width);
-        if (!x) { Py_CLEAR(out); goto done; }
-        PyTuple_SET_ITEM(out, k, x);
-    }
-    PyObject *e = PyBytes_FromStringAndSize((const char *)eta, 32);
-    if (!e) { Py_CLEAR(out); goto done; }
-    PyTuple_SET_ITEM(out, 4, e);
+    out = ciphertext_tuple(g, &s, v, eta);
 done:
     mpz_clear_n(v, 12);
     scratch_free(&s);
@@ -1433,17 +1439,9 @@ static PyObject *Group_eval_many(Group *g, PyObject *items) {
     for (Py_ssize_t i = 0; i < n; i++) {
         unsigned char eta[32];
         f_hash(g, &s, eta, tag[i]);
-        PyObject *c = PyTuple_New(5);
+        PyObject *c = ciphertext_tuple(g, &s, v + 12 * i, eta);
         if (!c) { Py_CLEAR(out); goto done; }
         PyList_SET_ITEM(out, i, c);
-        for (int k = 0; k < 4; k++) {
-            PyObject *x = py_from_mpz(v[12 * i + k], s.buf, g->width);
-            if (!x) { Py_CLEAR(out); goto done; }
-            PyTuple_SET_ITEM(c, k, x);
-        }
-        PyObject *e = PyBytes_FromStringAndSize((const char *)eta, 32);
-        if (!e) { Py_CLEAR(out); goto done; }
-        PyTuple_SET_ITEM(c, 4, e);
     }
 done:
     for (Py_ssize_t i = 0; i < inited; i++) { for (int k = 0; k < 12; k++) mpz_clear(v[12 * i + k]); mpz_clear(tag[i]); }
