@@ -5,6 +5,11 @@ stage by the time elapsed since the last one, with the current held, so a late w
 stage just as late as on hardware.  The current goes out as a 16-bit DA code and comes back as
 the current the amplifier would make of it; the position comes back as a wrapping 32-bit
 encoder count, unwrapped and scaled by the lead and counts per revolution.
+
+With ``output_stage: process`` (the default on a real clock) the stage is a board in its own
+process (`output_stage.SimBoard`): it goes on moving under the held current whatever the daemon
+does, and it holds the output watchdog — a current stands at most ``daemon.watchdog_ms`` after
+the loop stops writing.  ``inline`` keeps the model in this process (virtual-time runs).
 """
 from __future__ import annotations
 
@@ -18,8 +23,9 @@ from .stage_model import StageModel, StageParams
 class SimDriver(Driver):
     name = "sim"
 
-    def __init__(self, params: StageParams | None = None, clock=time.monotonic):
+    def __init__(self, params: StageParams | None = None, clock=time.monotonic, board=None):
         super().__init__()
+        self.board = board  # an output_stage.OutputStage, or None: the model runs in this process
         self.params = params or StageParams()
         self.stage = StageModel(self.params)
         self.max_current_a = self.params.max_current_amperes
@@ -30,28 +36,51 @@ class SimDriver(Driver):
         self.last_code = None
 
     @classmethod
-    def from_config(cls, cfg_driver: dict, clock=time.monotonic, **_) -> "SimDriver":
-        return cls(StageParams.from_config(cfg_driver["sim"]), clock=clock)
+    def from_config(cls, cfg_driver: dict, clock=time.monotonic, watchdog_s: float = 0.03, realtime: dict | None = None,
+                    **_) -> "SimDriver":
+        section = cfg_driver["sim"]
+        board = None
+        if section.get("output_stage") == "process" and clock is time.monotonic:  # a board runs in real time only
+            from .output_stage import OutputStage
+
+            board = OutputStage("sim", {k: v for k, v in section.items() if k in StageParams.__dataclass_fields__},
+                                watchdog_s, realtime, section.get("da_log"))
+        return cls(StageParams.from_config(section), clock=clock, board=board)
 
     def _sync(self) -> None:
         self.stage.advance_to(self.clock())
 
     def _open_hw(self) -> None:
-        self._sync()
-        self._unwrap.update(self.stage.counts() & 0xFFFFFFFF)  # start tracking the wrap from here
+        if self.board is not None:
+            self.board.open()
+        self._unwrap = Unwrap32()
+        self._unwrap.update(self._raw_counts())  # start tracking the wrap from here
 
     def _close_hw(self) -> None:
-        self._sync()
+        if self.board is not None:
+            self.board.close()
+        else:
+            self._sync()
 
     def _write_current_hw(self, amperes: float) -> None:
-        self._sync()
         code = self.current_scale.code(amperes)
         self.last_code = code
+        if self.board is not None:
+            self.board.write(amperes)
+            return
+        self._sync()
         self.stage.set_current(self.current_scale.amperes_of_code(code))
 
-    def read_position_m(self) -> float:
+    def _raw_counts(self) -> int:
+        if self.board is not None:
+            counts, self._end_stop = self.board.read()
+            return counts
         self._sync()
-        return self.encoder_scale.metres(self._unwrap.update(self.stage.counts() & 0xFFFFFFFF))
+        self._end_stop = self.stage.at_end_stop
+        return self.stage.counts() & 0xFFFFFFFF
+
+    def read_position_m(self) -> float:
+        return self.encoder_scale.metres(self._unwrap.update(self._raw_counts()))
 
     def faults(self) -> list[DriverFault]:
-        return [DriverFault("end stop")] if self.stage.at_end_stop else []
+        return [DriverFault("end stop")] if getattr(self, "_end_stop", False) else []

@@ -35,8 +35,11 @@ def stub_path(tmp_path_factory):
 
 
 @pytest.fixture
-def stub(stub_path, tmp_path):
-    # A private copy per test, so the stub's static state starts fresh.
+def stub(stub_path, tmp_path, monkeypatch):
+    # A private copy per test, so the stub's static state starts fresh; its DA lock files and
+    # its DA log (every output, from whichever process holds the board) in the test's folder.
+    monkeypatch.setenv("PEX_STUB_DIR", str(tmp_path))
+    monkeypatch.setenv("PEX_STUB_DA_LOG", str(tmp_path / "stub-da.log"))
     path = tmp_path / "libpexstub.so"
     shutil.copy(stub_path, path)
     lib = ctypes.CDLL(str(path))
@@ -47,4 +50,5 @@ def stub(stub_path, tmp_path):
     lib.StubFailNext.argtypes = [ctypes.c_char_p, ctypes.c_uint]
     lib.StubSetCounterRaw.argtypes = [ctypes.c_ulong]
     lib.path = str(path)
+    lib.da_log = tmp_path / "stub-da.log"
     return lib

@@ -2,6 +2,12 @@
  * Same exported names and C signatures as the hardware notes give; records what it is asked,
  * and has hooks (Stub*) to read the last DA output, set the counter and inject failures. */
 #include <string.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include <fcntl.h>
+#include <unistd.h>
+#include <sys/file.h>
 
 typedef struct { unsigned long ulChNo; unsigned long ulRange; } DASMPLCHREQ;
 typedef struct { unsigned long v[9]; } DABOARDSPEC;
@@ -20,8 +26,29 @@ static unsigned int check(const char *fn) {
     return 0;
 }
 
-unsigned int DaOpen(int dev) { unsigned int rc = check("DaOpen"); if (!rc) da_open = 1; return rc; }
-unsigned int DaClose(int dev) { unsigned int rc = check("DaClose"); da_open = 0; return rc; }
+/* One process at a time per DA device, as docs/hardware.md assumes of the vendor's driver: a lock
+ * file per device in $PEX_STUB_DIR (default /tmp); a second DaOpen, from this process or another,
+ * fails with 0xC0000011 while the first holds it. */
+static int da_lock_fd = -1;
+static FILE *da_log = NULL;
+unsigned int DaOpen(int dev) {
+    unsigned int rc = check("DaOpen"); if (rc) return rc;
+    char path[512]; const char *dir = getenv("PEX_STUB_DIR");
+    snprintf(path, sizeof path, "%s/pex-stub-da-%d.lock", dir ? dir : "/tmp", dev);
+    int fd = open(path, O_RDWR | O_CREAT | O_CLOEXEC, 0600);
+    if (fd < 0) return 0xC0000012u;
+    if (flock(fd, LOCK_EX | LOCK_NB) != 0) { close(fd); return 0xC0000011u; }
+    da_lock_fd = fd; da_open = 1;
+    /* every DA output as "t_s code" (CLOCK_MONOTONIC), flushed at once: readable after a kill */
+    const char *logp = getenv("PEX_STUB_DA_LOG");
+    if (logp && !da_log) da_log = fopen(logp, "a");
+    return 0;
+}
+unsigned int DaClose(int dev) {
+    unsigned int rc = check("DaClose"); da_open = 0;
+    if (da_lock_fd >= 0) { close(da_lock_fd); da_lock_fd = -1; }
+    return rc;
+}
 unsigned int DaGetDeviceInfo(int dev, DABOARDSPEC *spec) {
     unsigned int rc = check("DaGetDeviceInfo"); if (rc) return rc;
     memset(spec, 0, sizeof *spec); spec->v[3] = channels; spec->v[4] = resolution; return 0;
@@ -30,7 +57,12 @@ unsigned int DaOutputDA(int dev, unsigned long n, DASMPLCHREQ *req, void *data) 
     unsigned int rc = check("DaOutputDA"); if (rc) return rc;
     if (!da_open) return 0xC0000010u;
     last_n = n; last_ch = req[0].ulChNo; last_range = req[0].ulRange;
-    last_code = ((unsigned short *)data)[0]; outputs++; return 0;
+    last_code = ((unsigned short *)data)[0]; outputs++;
+    if (da_log) {
+        struct timespec ts; clock_gettime(CLOCK_MONOTONIC, &ts);
+        fprintf(da_log, "%ld.%09ld %u\n", (long)ts.tv_sec, ts.tv_nsec, (unsigned)last_code); fflush(da_log);
+    }
+    return 0;
 }
 unsigned int PencOpen(int dev, unsigned long flags) { unsigned int rc = check("PencOpen"); if (!rc) pc_open = 1; return rc; }
 unsigned int PencClose(int dev) { pc_open = 0; return check("PencClose"); }

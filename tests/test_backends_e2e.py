@@ -25,13 +25,14 @@ def test_closed_loop_on_the_pex_back_end(tmp_path, keyset, stub):
     cfg_path = write_config(tmp_path, keyset=keyset, driver={"name": "pex", "pex": {"da_library": stub.path, "counter_library": stub.path}})
     ctl = start_controller(tmp_path, cfg_path)
     try:
-        before = stub.StubOutputs()
         loop, summary, rows = run(cfg_path, tmp_path, 1.0)
     finally:
         ctl.stop()
     assert not any(r["fault"].startswith("driver") for r in rows)
-    assert stub.StubOutputs() - before >= len(rows)  # a DA write every cycle
-    assert stub.StubLastCode() == loop.driver.zero_code and stub.StubDaOpen() == 0  # 0 V, closed
+    # The DA is the output stage's (another process): the stub's DA log has what the board got.
+    codes = [int(line.split()[1]) for line in stub.da_log.read_text().splitlines()]
+    assert len(codes) >= len(rows)  # a DA write every cycle
+    assert codes[-1] == loop.driver.zero_code and stub.StubDaOpen() == 0  # 0 V, and never opened in this process
 
 
 def test_closed_loop_on_the_can_back_end(tmp_path, keyset):

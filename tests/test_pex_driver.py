@@ -9,6 +9,7 @@ from khe_stage.drivers.pex import PexDriver
 
 def section(stub, **kw):
     u_bound = 2 * kw.get("max_current_amperes", 3.6)  # the decoding bound must lie beyond the current limit
+    kw.setdefault("output_stage", "inline")  # the binding in this process; the output stage: tests/test_output_stage.py
     cfg = config.validate({"driver": {"name": "pex", "pex": {"da_library": stub.path, "counter_library": stub.path, **kw}},
                            "crypto": {"u_bound_amperes": u_bound}})
     return cfg["driver"]
@@ -116,7 +117,7 @@ def test_board_that_does_not_match_the_config_is_refused(stub):
 
 def test_missing_library_is_a_clear_error(tmp_path):
     cfg = config.validate({"driver": {"name": "pex", "pex": {"da_library": str(tmp_path / "nope.so"), "counter_library": str(tmp_path / "nope.so")}}})
-    with pytest.raises(DriverError, match="cannot load the board libraries"):
+    with pytest.raises(DriverError, match="cannot load the (counter|DA) library"):
         create(cfg["driver"]).open()
 
 

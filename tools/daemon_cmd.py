@@ -55,13 +55,23 @@ def main(args) -> int:
     duration = cfg["reference"]["duration_s"] if args.duration is None else args.duration
     if duration == 0:
         duration = 10 * 365 * 24 * 3600.0  # a service runs until SIGTERM
-    try:
-        with loop.driver:
-            summary = loop.run(duration)
-    finally:
-        if cyclelog is not None:
-            cyclelog.close()
-        notifier.stopping()
+    from khe_stage.daemon.ops.shutdown import StopRequested, StopSignals
+    from khe_stage.daemon.plant.loop import STOP_SIGNALS
+
+    summary = None
+    with StopSignals(STOP_SIGNALS) as stop_signals:  # outside the loop a stop signal unwinds (shutdown.py)
+        try:
+            with loop.driver:
+                summary = loop.run(duration)
+        except StopRequested as exc:
+            log.warning("%s before the loop ran", exc)
+        finally:
+            stop_signals.closing = True
+            if cyclelog is not None:
+                cyclelog.close()
+            notifier.stopping()
+            if summary is None:
+                summary = loop.summary(failed=True, error="stopped before the loop ran")
     summary["log_rows_dropped"] = cyclelog.dropped if cyclelog is not None else 0
     # systemd's SIGTERM is the service's normal end: judged by the other reasons, and exit 0
     stopped_by_service = summary.get("interrupted") == "SIGTERM"

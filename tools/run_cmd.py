@@ -1,7 +1,8 @@
 """`khe-stage run`: one experiment, end to end, with the controller in its own process.
 
     1. keys: use the configured key files, or generate a key set there (keys.bits) if none exists
-    2. Enc(Φ̄) of the configured controller, written to keys.enc_phi (fresh for every run)
+    2. Enc(Φ̄) of the configured controller at keys.enc_phi, written (atomically) only when the
+       file does not already hold it: two runs of one config never invalidate each other's
     3. DIR/controller.yaml: the same config without keys.decryption, for the controller process
     4. start `khe-stage controller` as a child process; wait for its READY=1 on a notify socket
     4a. with --mitm RULES.json, start `khe-stage mitm` the same way, and point the plant at it
@@ -14,11 +15,16 @@ The log is flushed and the summary written even when the run fails part-way.
 """
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import ctypes.util
+import fcntl
 import json
 import logging
 import math
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -32,12 +38,16 @@ from khe_stage.daemon.ops import config
 from khe_stage.daemon.encrypted import matrix as encrypted_product
 from khe_stage.daemon.khe import keyfiles
 from khe_stage.daemon.khe import textbook as khe_textbook
+from khe_stage.daemon.encrypted import encoder
 from khe_stage.daemon.ops.cyclelog import write_summary
+from khe_stage.daemon.ops.shutdown import StopRequested, StopSignals
 from khe_stage.daemon.errors import UserError
 from khe_stage.daemon.plant import verdict
+from khe_stage.daemon.plant.loop import STOP_SIGNALS
 from khe_stage.daemon.plant.service import make_plant_loop
 
 log = logging.getLogger("khe_stage.run")
+PR_SET_PDEATHSIG = 1
 
 
 def add_arguments(p) -> None:
@@ -74,10 +84,55 @@ def ensure_keys(cfg: dict) -> None:
     log.info("generated a %d-bit key set %s in %.0f ms at %s", pk.bits, pk.fingerprint(), 1e3 * (time.perf_counter() - t), pk_path.parent)
 
 
-def encrypt_phi(cfg: dict) -> None:
+@contextlib.contextmanager
+def keys_locked(cfg: dict):
+    """Two runs of one config share its key folder: one at a time makes or checks the keys and
+    Enc(Φ̄) (an advisory lock on a file beside the public key)."""
+    folder = Path(cfg["keys"]["public"]).parent
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".khe-stage-keys.lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _enc_phi_matches(path: Path, pk, skd, Phi, gamma_phi) -> bool:
+    """Whether the Enc(Φ̄) at ``path`` already encrypts this Φ̄ under this key set (Dec of every
+    entry equals Ecd(Φ_ij)): then it is kept, so that a controller serving it stays valid."""
+    if not path.exists():
+        return False
+    try:
+        em = encrypted_product.EncryptedMatrix.load(path, pk)
+    except ValueError:
+        return False
+    g = encoder.as_gain(gamma_phi)
+    if em.gamma != g or em.shape != Phi.shape:
+        return False
+    for row_cts, row in zip(em.cts, Phi.tolist()):
+        for pair, v in zip(row_cts, row):
+            if tuple(khe_textbook.dec(pk, skd, c) for c in pair) != tuple(encoder.ecd(float(v), g, pk.p)):
+                return False
+    return True
+
+
+def encrypt_phi(cfg: dict) -> bool:
+    """Enc(Φ̄) of the configured controller at keys.enc_phi, written only when the file does not
+    already hold it, and atomically (a temporary file renamed over it): a controller that is
+    reading it, or serving it to another run, never sees a half-written or changed file in vain.
+    Returns whether it was written."""
     pk = keyfiles.load_public_key(cfg["keys"]["public"])
+    skd = keyfiles.load_decryption_key(cfg["keys"]["decryption"], pk)
     design = config.controller_design(cfg)
-    encrypted_product.encrypt_matrix(pk, design.Phi.tolist(), cfg["crypto"]["gamma_phi"]).save(cfg["keys"]["enc_phi"])
+    path = Path(cfg["keys"]["enc_phi"])
+    if _enc_phi_matches(path, pk, skd, design.Phi, cfg["crypto"]["gamma_phi"]):
+        return False
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    encrypted_product.encrypt_matrix(pk, design.Phi.tolist(), cfg["crypto"]["gamma_phi"]).save(tmp)
+    os.replace(tmp, path)
+    log.info("wrote Enc(Φ̄) of the configured %s controller to %s", design.kind, path)
+    return True
 
 
 def controller_config(cfg: dict, path: Path) -> Path:
@@ -85,6 +140,17 @@ def controller_config(cfg: dict, path: Path) -> Path:
     doc["keys"] = dict(doc["keys"], decryption=None)
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path
+
+
+def _die_with_parent(parent_pid: int):
+    """A child's set-up: SIGTERM when this process dies, whatever kills it (SIGKILL included), so
+    that no controller or proxy outlives its run re-parented to PID 1; a parent that died
+    before the call is caught by the check after it."""
+    def setup():
+        ctypes.CDLL(ctypes.util.find_library("c")).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent_pid:
+            os._exit(1)
+    return setup
 
 
 class ServiceProcess:
@@ -109,6 +175,7 @@ class ServiceProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "khe_stage.tools.cli", *self.argv],
             stdout=self._log, stderr=subprocess.STDOUT, env=env, stdin=subprocess.DEVNULL,
+            preexec_fn=_die_with_parent(os.getpid()),
         )
         give_up = time.monotonic() + timeout_s
         try:
@@ -163,30 +230,53 @@ class MitmProcess(ServiceProcess):
         super().__init__(["mitm", "--config", str(config_path), "--listen", listen, "--upstream", upstream, "--rules", str(rules)], log_path)
 
 
-RUN_FILES = ("log.csv", "summary.json", "controller.log", "controller.yaml", "mitm.log")
+RUN_FILES = ("run.json", "log.csv", "summary.json", "controller.log", "controller.yaml", "mitm.log")
+
+
+def _claim(folder: Path) -> bool:
+    """Take ``folder`` for this run: its run.json is created exclusively (O_EXCL), so that of two
+    runs started at once into the same --out only one gets it; a folder holding an earlier run's
+    files is not free either."""
+    if any((folder / name).exists() for name in RUN_FILES):
+        return False
+    try:
+        fd = os.open(folder / "run.json", os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as f:
+        json.dump({"pid": os.getpid(), "argv": sys.argv, "started_unix_s": time.time()}, f)
+    return True
 
 
 def run_folder(out: Path, force: bool = False) -> Path:
-    """Where a run into ``out`` goes: ``out`` itself if it holds no run; with ``force``, ``out``
-    with the earlier run's files removed; else the first free ``out/run-N`` (N = 2, 3, …), so
-    that a command can be rerun as written and never mixes two runs in one folder."""
+    """Where a run into ``out`` goes, claimed for it (`_claim`): ``out`` itself if it holds no
+    run; with ``force``, ``out`` with the earlier run's files removed; else the first free
+    ``out/run-N`` (N = 2, 3, …), so that a command can be rerun as written, and two runs started
+    together never write into one folder."""
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: is a file; give a folder for log.csv and summary.json")
-    if not any((out / name).exists() for name in RUN_FILES):
-        return out
+    out.mkdir(parents=True, exist_ok=True)
     if force:
         for name in RUN_FILES:
             (out / name).unlink(missing_ok=True)
         for rotated in out.glob("log.csv.*"):
             rotated.unlink()
+    if _claim(out):
         return out
     n = 2
-    while (out / f"run-{n}").exists():
-        n += 1
-    return out / f"run-{n}"
+    while True:
+        folder = out / f"run-{n}"
+        try:
+            folder.mkdir()
+        except FileExistsError:
+            n += 1
+            continue
+        if _claim(folder):
+            return folder
 
 
-def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None = None, mitm_rules: str | None = None) -> dict:
+def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None = None, mitm_rules: str | None = None,
+        stop_signals: StopSignals | None = None) -> dict:
     """One run into the folder ``out`` (see `run_folder` for choosing it): controller process
     (and, with ``mitm_rules``, a proxy process in front of it), the plant loop in this process;
     returns the summary, also written to DIR/summary.json."""
@@ -200,8 +290,9 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
         # runs of the same config by two users or two CI jobs never meet
         private = Path(tempfile.mkdtemp(prefix="khe-run-")) / "ctl.sock"
         cfg = dict(cfg, transport=dict(cfg["transport"], address=f"unix:{private}"))
-    ensure_keys(cfg)
-    encrypt_phi(cfg)
+    with keys_locked(cfg):
+        ensure_keys(cfg)
+        encrypt_phi(cfg)
     ctl_cfg = controller_config(cfg, out / "controller.yaml")
     extra = []
     if attack:
@@ -242,6 +333,8 @@ def run(cfg: dict, out: Path, duration: float | None = None, attack: str | None 
         error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
         raise
     finally:
+        if stop_signals is not None:
+            stop_signals.closing = True  # a second signal must not cut the closing short
         if proxy is not None:
             proxy.stop()
         rc = controller.stop()
@@ -264,7 +357,14 @@ def main(args) -> int:
     out = run_folder(Path(args.out), args.force)
     if out != Path(args.out):
         log.info("%s holds an earlier run; this one goes to %s (--force replaces it instead)", args.out, out)
-    summary = run(cfg, out, args.duration, args.attack, args.mitm)
+    # Outside the loop a stop signal unwinds the run (shutdown.py); inside it, the loop's own
+    # handlers end the cycle at 0 A.  Either way the summary is written.
+    with StopSignals(STOP_SIGNALS) as stop_signals:
+        try:
+            summary = run(cfg, out, args.duration, args.attack, args.mitm, stop_signals)
+        except StopRequested as exc:
+            log.warning("%s before the loop ran; the run's files are in %s", exc, out)
+            summary = json.loads((out / "summary.json").read_text())
     keep = ("rho", "cycles", "deadline_misses", "deadline_miss_fraction", "zeroed_cycles", "zeroed_by_reason", "saturated_cycles",
             "fault_to_zero_ms", "latency_ms", "cycle_ms", "realtime", "host_steal_fraction")
     print(json.dumps({k: summary.get(k) for k in keep} | {"detections": len(summary["detections"])}, indent=1))

@@ -62,6 +62,7 @@ class ControllerServer:
             raise UserError(f"{keys['enc_phi']}: Enc(Φ̄) was made with γΦ = {enc_phi.gamma}, but crypto.gamma_phi is {configured}: "
                             "re-run khe-stage encrypt-phi, or fix the config")
         self.hello = protocol.Hello.of(self.pk, enc_phi)  # of the file as served (an attack changes the engine's copy only)
+        self._enc_phi_seen = self._enc_phi_stat()  # a later change of the file is said once (_check_enc_phi_file)
         self.engine = ControllerEngine(self.pk, skh, enc_phi)
         self.max_frame = cfg["transport"]["max_frame_bytes"]
         self.tls = tls.TlsSettings.from_config(cfg["transport"]["tls"])
@@ -81,14 +82,31 @@ class ControllerServer:
     def stop(self, *_):
         self._stop = True
 
+    def _enc_phi_stat(self):
+        try:
+            st = os.stat(self.cfg["keys"]["enc_phi"])
+            return st.st_ino, st.st_mtime_ns, st.st_size
+        except OSError:
+            return None
+
+    def _check_enc_phi_file(self) -> None:
+        """One line when keys.enc_phi changed on disk since it was loaded: this process goes on
+        serving the Enc(Φ̄) it loaded, and a plant that binds the new file will be refused."""
+        now = self._enc_phi_stat()
+        if now != self._enc_phi_seen:
+            self._enc_phi_seen = now
+            log.warning("%s changed on disk since this controller loaded it; it keeps serving the Enc(Φ̄) it loaded "
+                        "(digest %s): restart it to serve the new file", self.cfg["keys"]["enc_phi"], self.hello.phi_digest.hex()[:16])
+
     # ---- serving --------------------------------------------------------------------------
     def serve_forever(self, ready=None) -> None:
-        signal.signal(signal.SIGTERM, self.stop)
-        signal.signal(signal.SIGINT, self.stop)
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT):
+            signal.signal(sig, self.stop)
         from khe_stage.daemon.ops import realtime
 
         rt = self.cfg["controller_process"]["realtime"]
         rt_state = realtime.apply(rt, "controller")
+        realtime.cover_threads(rt, rt_state)  # the metrics server, the attack interface (realtime.py)
         self.spin = rt_state.spin
         realtime.bound_gil_handover()
         self.engine.refill()
@@ -106,6 +124,7 @@ class ControllerServer:
                 if not r:
                     continue
                 conn, _ = srv.accept()
+                self._check_enc_phi_file()
                 address.tune(conn)
                 conn = self._secure(conn)
                 if conn is None:

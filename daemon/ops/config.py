@@ -74,6 +74,11 @@ def _stage_section() -> Section:
             "substeps": Key("int", "integration substeps per period", _SP.substeps, min=1, max=10000),
             "seed": Key("int", "seed of the encoder noise generator", _SP.seed),
             "encoder_noise_counts": Key("float", "standard deviation of encoder read noise", _SP.encoder_noise_counts, "counts", min=0),
+            "output_stage": Key("str", "sim only: 'process' = the stage is a board in its own process, which holds the output "
+                                "and its watchdog (drivers/output_stage.py); 'inline' = in the loop's process (virtual time)",
+                                "process", choices=("process", "inline")),
+            "da_log": Key("path", "sim only: append every DA write the board receives as CSV t_s,amperes,source "
+                          "(CLOCK_MONOTONIC seconds; source loop or watchdog)", None, nullable=True),
         },
         "the simulated stage (driver 'sim', and the CAN test drive)",
     )
@@ -194,6 +199,9 @@ SCHEMA = Section(
                                         "bytes", min=10_000),
                 "log_keep_files": Key("int", "rotated cycle logs kept (log_csv.1 … .N); with log_rotate_bytes, bounds the disk used",
                                       20, min=0),
+                "watchdog_ms": Key("float", "output watchdog: a current stands at most this long after the loop stops "
+                                   "writing (output-stage process, or the CAN drive's heartbeat consumer)", 30.0, "ms",
+                                   min=5.0, max=1000.0),
                 "realtime": _realtime_section("while the loop runs"),
                 "verdict": Section(
                     {
@@ -250,6 +258,11 @@ SCHEMA = Section(
                         "position_sign": Key("int", "+1, or −1 to flip the axis in software", 1, choices=(1, -1)),
                         "counts_per_rev": Key("int", "counts per motor revolution as the board counts them", 67108864, "counts", min=1),
                         "lead_m": Key("float", "ball-screw lead", 0.010, "m/rev", min=0),
+                        "output_stage": Key("str", "'process' = the DA is held by an output-stage process with the watchdog "
+                                            "(drivers/output_stage.py); 'inline' = by the loop's process, no watchdog",
+                                            "process", choices=("process", "inline")),
+                        "da_log": Key("path", "with output_stage: process, append every DA write as CSV t_s,amperes,source",
+                                      None, nullable=True),
                     },
                     "Interface PEX boards on the stage PC (driver 'pex')",
                 ),

@@ -10,6 +10,7 @@ import ctypes.util
 import gc
 import logging
 import os
+import threading
 import time
 from dataclasses import dataclass
 
@@ -108,6 +109,58 @@ def apply(rt: dict, who: str = "daemon") -> RealtimeState:
         ", CPU kept awake at idle priority" if awake else "", fallback,
         " — a spinning SCHED_FIFO task starves its CPU" if fifo and state.spin else "")
     return state
+
+
+# Priorities, relative to a process's own ``priority`` (the loop's, or the controller's):
+#   output stage (drivers/output_stage.py)      + 5   it must run whatever the loop does
+#   CAN master heartbeat (drivers/can_drive.py) + 1   a heartbeat must not wait for a cycle
+#   the process's main thread (loop, server)      0
+#   every other thread of the process           − 1   cycle log, metrics server, attack interface
+HELPER_PRIORITY_BELOW = 1
+
+
+def cover_threads(rt: dict, state: "RealtimeState") -> list[int]:
+    """Put every other thread of this process under SCHED_FIFO at ``priority − 1`` on the
+    process's CPUs; return their thread ids.
+
+    Why: a realtime loop in CPython is only as fast as the slowest thread holding the GIL.  A
+    SCHED_OTHER helper (the cycle-log writer, the metrics server) preempted by any busy process
+    while it holds the GIL stalls the loop until it runs again: 175–792 missed periods in 30 s
+    beside CPU-bound processes, and a 604 ms stall.  One priority below the loop, on the loop's
+    CPU, a helper runs only while the loop waits and hands the GIL back within the switch
+    interval.  Threads started later inherit this from the thread that starts them (glibc's
+    default PTHREAD_INHERIT_SCHED): a metrics request's thread from the server thread."""
+    if not state.fifo:
+        return []
+    me = threading.get_native_id()
+    prio = max(1, rt["priority"] - HELPER_PRIORITY_BELOW)
+    cpus = {int(c) for c in rt["cpus"]} if rt["cpus"] else None
+    covered = []
+    for name in os.listdir("/proc/self/task"):
+        tid = int(name)
+        if tid == me:
+            continue
+        try:
+            if cpus:
+                os.sched_setaffinity(tid, cpus)
+            if os.sched_getscheduler(tid) != os.SCHED_FIFO or os.sched_getparam(tid).sched_priority < prio:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+            covered.append(tid)
+        except (ProcessLookupError, PermissionError, OSError) as exc:  # a thread that ended meanwhile, or a refusal
+            if not isinstance(exc, ProcessLookupError):
+                log.warning("realtime: thread %d stays under its scheduler (%s)", tid, exc)
+    return covered
+
+
+def thread_policies(pid: int | str = "self") -> dict:
+    """{thread id: (policy, priority)} of a process's threads (tests, and `khe-stage` checks)."""
+    out = {}
+    for name in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out[int(name)] = (os.sched_getscheduler(int(name)), os.sched_getparam(int(name)).sched_priority)
+        except OSError:
+            pass
+    return out
 
 
 # Python hands the GIL between threads only every "switch interval" (5 ms by default): a log or
