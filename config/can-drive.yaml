@@ -38,6 +38,6 @@ driver:
     reply_timeout_s: 0.002           # SYNC → TPDO1
     master_node_id: 127              # our heartbeat goes out as 0x77F ...
     master_heartbeat_ms: 20          # ... every 20 ms
-    drive_consumer_timeout_ms: 100   # 0x1016:01: the drive acts when ours is missing 100 ms
+    drive_consumer_timeout_ms: 100   # 0x1016:01, at most: with daemon.watchdog_ms 30 the drive gets 10 ms
     abort_connection_option: 2       # 0x6007: then it disables voltage (torque off, no fault to reset)
     drive_heartbeat_ms: 50           # 0x1017: three missed are a fault here

@@ -11,7 +11,7 @@ index:sub-index when the drive refuses it or answers differently:
                   transmission type 255 (applied on receipt) or 1 (applied at SYNC), `rpdo_applies`
     0x1800/0x1A00 TPDO1: statusword 0x6041 (u16), position actual value 0x6064 (i32), on every SYNC
     0x1017        the drive's heartbeat, every `drive_heartbeat_ms`
-    0x1016:01     the drive consumes ours: node `master_node_id`, lost after `drive_consumer_timeout_ms`
+    0x1016:01     the drive consumes ours: node `master_node_id`, lost after C (the watchdog, below)
     0x6007        abort connection option: what the drive does on its own when we are gone
 
 then NMT operational, controlword Shutdown (0x06): *ready to switch on*, power stage off.
@@ -44,12 +44,47 @@ it on re-arm under ``on_fault: latch``, and by itself under ``resume``, at most 
 controlword 0x80 (a rising edge of bit 7; 0x00 first if bit 7 was already set), then Shutdown
 0x06, Switch On 0x07, Enable Operation 0x0F.
 
-**The drive detects a lost master.**  The daemon produces its heartbeat (0x700 + master node)
-from a thread, every `master_heartbeat_ms` — but while a non-zero current stands, only as long
-as the loop keeps calling the driver (within `loop_stall_s`): a stalled loop or a dead process
-stops the heartbeat, and after `drive_consumer_timeout_ms` the drive takes its 0x6007 action
-(default 2, disable voltage: torque off, no fault to reset, so a restarted daemon can enable it
-again).
+**The drive's heartbeat consumer is the output watchdog.**  A current stands at most
+``daemon.watchdog_ms`` (W, passed as ``watchdog_s``) after the loop stops calling the driver,
+whether the loop stalls with the process alive or the process dies or is stopped.  Three numbers
+make the bound, each derived at open() from W, the loop period Ts (``controller.Ts``) and the
+configured keys, which act as upper limits:
+
+    consumer time  C = min(drive_consumer_timeout_ms, ⌊W/3⌋)   whole ms, written to 0x1016:01
+    loop stall     S = min(loop_stall_s, W − C)
+    heartbeat      P = min(master_heartbeat_ms, C/3)
+
+The daemon produces its heartbeat (0x700 + `master_node_id`) from a thread of its own every P —
+but while a non-zero current stands, only while the loop has called the driver (a read or a write)
+within the last S.  So the last heartbeat leaves less than S after the loop's last call, and the
+drive, missing heartbeats for C, takes its 0x6007 action: the current stands at most
+S + C ≤ W after the last call (a process that is killed or stopped takes its heartbeat with
+it, so then C after that moment, and still S + C after its last call at most), plus the drive's
+own reaction (its consumer's resolution: the simulated drive checks every 2 ms; with 0x6007 = 3
+a real drive's quick-stop ramp).  Defaults (W = 30 ms, Ts = 10 ms): C = 10 ms, S = 20 ms,
+P = 3.3 ms.
+
+Why these: S must exceed the longest gap between the loop's calls, one period, or a running loop
+would stop its own heartbeat; a whole period more covers a late start (beside CPU-bound processes
+cycles were seen to start up to 20–30 ms late), so open() requires S ≥ 2·Ts (W ≥ 3·Ts with the
+defaults).  P ≤ C/3 lets two heartbeats in a row be late or lost
+before the drive acts (the heartbeat thread's own jitter, or ticks skipped while the loop ran a
+little late).  C is the heartbeat thread's margin, S the loop's: a FIFO thread above the loop
+needs little, a loop that must not trip on a late period needs more, so C takes a third of W.  open()
+refuses, with a one-line error naming the keys, S < 1.5·Ts, C < 3 ms (a heartbeat under 1 ms) and
+0x6007 = 0 (a drive that does nothing when the heartbeat stops bounds nothing).  0x6007 = 2 (the
+default, disable voltage) leaves no fault to reset, so a restarted daemon can enable it again.
+
+**The heartbeat thread runs at a realtime priority.**  When the thread that opens the driver, or
+later enables it (the daemon's loop, after `realtime.apply`), runs SCHED_FIFO at priority p, the
+heartbeat thread puts itself (``os.sched_setscheduler(0, ...)`` from inside: on Linux it applies
+to the calling thread only) under SCHED_FIFO at p + 1, capped at 99; it goes back to SCHED_OTHER
+when the caller is not FIFO.  It waits with blocking sleeps (``Event.wait``) on absolute
+``time.monotonic`` deadlines, never spinning, and after a late wake-up it skips the missed
+deadlines instead of sending a burst.  It is the only thread the driver leaves behind: canopen's
+notifier thread serves the set-up and is stopped (open() fails if it does not end), and python-can
+starts none for the buses used here (socketcan, virtual).  A simulated drive (``simulate_drive``)
+stands for another device: its threads are not the driver's and are not raised.
 
 **SYNC after skipped periods.**  SYNC goes out when the loop reads, once per period; an overrun
 skips periods and so skips their SYNCs.  The overrun path has already written 0 A (applied on
@@ -62,9 +97,12 @@ Current → torque: ‰ = 1000 · I / rated_current (torque ∝ current in the d
 from __future__ import annotations
 
 import logging
+import math
+import os
 import struct
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
@@ -95,6 +133,84 @@ REQUIRED_OBJECTS = {
 }
 
 
+DEFAULT_WATCHDOG_S = 0.030  # daemon.watchdog_ms's default, for a driver created without it
+STALL_PERIODS = 2.0  # the loop-stall gate S is at least this many loop periods (module docstring)
+MIN_HEARTBEAT_MS = 1.0  # our heartbeat period P is at least this (so the consumer time C ≥ 3 ms)
+
+
+@dataclass(frozen=True)
+class WatchdogTiming:
+    """The three numbers behind the output watchdog on CAN (module docstring)."""
+
+    consumer_ms: int  # C: 0x1016:01, the drive acts when our heartbeat is missing this long
+    stall_s: float  # S: while a current stands, the heartbeat stops when the loop has not called for this long
+    heartbeat_s: float  # P: our heartbeat period
+
+    @property
+    def bound_s(self) -> float:
+        """How long a current stands at most after the loop's last call (the drive's own reaction aside)."""
+        return self.stall_s + self.consumer_ms / 1000.0
+
+
+def watchdog_timing(section: dict, watchdog_s: float, period_s: float) -> WatchdogTiming:
+    """C, S and P from ``daemon.watchdog_ms`` (``watchdog_s``), the loop period and the
+    ``driver.can`` keys (upper limits); a `DriverError` naming the keys when they cannot meet
+    the bound."""
+    w_ms, ts_ms = watchdog_s * 1e3, period_s * 1e3
+    if section["abort_connection_option"] == 0:
+        raise DriverError(f"can: driver.can.abort_connection_option is 0 (the drive does nothing when our heartbeat stops), "
+                          f"so daemon.watchdog_ms ({w_ms:g} ms) cannot bound the current: use 1 (fault), 2 (disable voltage) "
+                          "or 3 (quick stop)")
+    consumer_ms = min(int(section["drive_consumer_timeout_ms"]), math.floor(w_ms / 3 + 1e-9))
+    if consumer_ms < 3 * MIN_HEARTBEAT_MS:
+        raise DriverError(f"can: daemon.watchdog_ms ({w_ms:g} ms) and driver.can.drive_consumer_timeout_ms "
+                          f"({section['drive_consumer_timeout_ms']} ms) leave the drive a consumer time of {consumer_ms} ms: "
+                          f"at least {3 * MIN_HEARTBEAT_MS:g} ms is needed (our heartbeat, a third of it, at least "
+                          f"{MIN_HEARTBEAT_MS:g} ms)")
+    need_ms = STALL_PERIODS * ts_ms
+    if section["loop_stall_s"] * 1e3 < need_ms - 1e-9:
+        raise DriverError(f"can: driver.can.loop_stall_s ({section['loop_stall_s'] * 1e3:g} ms) is below {STALL_PERIODS:g} × "
+                          f"controller.Ts ({need_ms:g} ms): a loop calling the driver once per period would stop its own heartbeat")
+    stall_ms = min(section["loop_stall_s"] * 1e3, w_ms - consumer_ms)
+    if stall_ms < need_ms - 1e-9:
+        least_w = min(math.ceil(1.5 * need_ms), need_ms + section["drive_consumer_timeout_ms"])  # W − min(C, ⌊W/3⌋) ≥ need
+        raise DriverError(f"can: daemon.watchdog_ms ({w_ms:g} ms) is too short for controller.Ts ({ts_ms:g} ms): the loop-stall "
+                          f"gate (driver.can.loop_stall_s, at most watchdog_ms − consumer time {consumer_ms} ms = "
+                          f"{w_ms - consumer_ms:g} ms) must be at least {STALL_PERIODS:g} × Ts = {need_ms:g} ms; "
+                          f"set daemon.watchdog_ms ≥ {least_w:g} ms or a shorter controller.Ts")
+    heartbeat_ms = min(float(section["master_heartbeat_ms"]), consumer_ms / 3.0)
+    return WatchdogTiming(consumer_ms, stall_ms / 1e3, heartbeat_ms / 1e3)
+
+
+def next_deadline(deadline: float, now: float, period: float) -> float:
+    """The heartbeat's next deadline after ``deadline``: one period on, on the same grid of
+    absolute times; a thread woken a period or more late (starved, or its process stopped) goes
+    to the first grid point after ``now`` instead of sending a burst to catch up."""
+    deadline += period
+    if deadline <= now:
+        deadline += (math.floor((now - deadline) / period) + 1) * period
+    return deadline
+
+
+def fifo_priority_for_heartbeat() -> int | None:
+    """The heartbeat thread's SCHED_FIFO priority when the calling thread runs SCHED_FIFO at p:
+    p + 1, capped at 99 (None: the caller is not FIFO).
+
+    Why above the loop: two SCHED_FIFO threads of equal priority on one CPU run in turn only when
+    the running one blocks, and a loop that spins (``realtime.wait: spin``) or runs a long cycle
+    would keep a same-priority heartbeat from running at all — the drive would then stop a healthy
+    loop.  One above, the heartbeat preempts the loop for the few microseconds a frame takes and
+    blocks again, so it cannot starve the loop.  It still needs the GIL, which the loop hands over
+    within the switch interval (`realtime.bound_gil_handover`); a loop that stalls holding the GIL
+    stops the heartbeat, as a stalled loop should."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return None
+        return min(99, os.sched_getparam(0).sched_priority + 1)
+    except (AttributeError, OSError):  # not Linux
+        return None
+
+
 def state_of(statusword: int) -> str:
     """The CiA 402 state a statusword encodes (bits 6, 5, 3, 2, 1, 0)."""
     for mask, value, name in ((0x4F, 0x00, "not ready to switch on"), (0x4F, 0x40, "switch on disabled"),
@@ -118,9 +234,11 @@ def next_controlword(state: str, previous_cw: int) -> int:
 class CanDriver(Driver):
     name = "can"
 
-    def __init__(self, section: dict, stage_params=None, period_s: float = 0.01):
+    def __init__(self, section: dict, stage_params=None, period_s: float = 0.01, watchdog_s: float | None = None):
         super().__init__()
         self.s = section
+        self.watchdog_s = DEFAULT_WATCHDOG_S if watchdog_s is None else float(watchdog_s)
+        self.timing: WatchdogTiming | None = None  # derived at open()
         self.max_current_a = section["max_current_amperes"]
         self.node_id = section["node_id"]
         self.period_s = period_s
@@ -144,13 +262,16 @@ class CanDriver(Driver):
         self._last_call = time.monotonic()
         self._hb_stop = threading.Event()
         self._hb_thread: threading.Thread | None = None
+        self._hb_priority: int | None = None  # what the heartbeat thread should run at (None: SCHED_OTHER)
         self._warn_log = RateLimited(log, burst=5, window_s=10.0)
 
     @classmethod
-    def from_config(cls, cfg_driver: dict, period_s: float = 0.01, **_) -> "CanDriver":
+    def from_config(cls, cfg_driver: dict, period_s: float = 0.01, watchdog_s: float | None = None, **_) -> "CanDriver":
+        """``watchdog_s``: ``daemon.watchdog_ms`` / 1000, the bound on a standing current (module
+        docstring); without it, that key's default."""
         from .stage_model import StageParams
 
-        return cls(cfg_driver["can"], StageParams.from_config(cfg_driver["sim"]), period_s)
+        return cls(cfg_driver["can"], StageParams.from_config(cfg_driver["sim"]), period_s, watchdog_s)
 
     # ---- frames on the loop's own path ----------------------------------------------------------
     def _send(self, arbitration_id: int, data: bytes) -> None:
@@ -233,15 +354,47 @@ class CanDriver(Driver):
 
     # ---- the master heartbeat -----------------------------------------------------------------
     def _heartbeat(self) -> None:
-        period = self.s["master_heartbeat_ms"] / 1000.0
+        """Every P on absolute deadlines, with blocking waits; gated on the loop's calls while a
+        current stands (module docstring)."""
         cob = 0x700 + self.s["master_node_id"]
-        while not self._hb_stop.wait(period):
+        period, stall = self.timing.heartbeat_s, self.timing.stall_s
+        applied = object()  # the priority this thread last put itself at (nothing yet)
+        deadline = time.monotonic()
+        while True:
+            wanted = self._hb_priority
+            if wanted != applied:
+                applied = wanted
+                self._set_own_priority(wanted)
             # while a current stands, only a loop that is still calling us keeps the drive on
-            if self.last_current_a == 0.0 or time.monotonic() - self._last_call < self.s["loop_stall_s"]:
+            if self.last_current_a == 0.0 or time.monotonic() - self._last_call < stall:
                 try:
                     self.bus.send(can.Message(arbitration_id=cob, data=bytes([NMT_OPERATIONAL]), is_extended_id=False))
                 except (can.CanError, OSError, AttributeError):
                     pass  # the bus is going away, or briefly full: the drive's consumer times out
+            now = time.monotonic()
+            deadline = next_deadline(deadline, now, period)
+            if self._hb_stop.wait(deadline - now):  # a blocking sleep until the deadline (or close())
+                return
+
+    def _set_own_priority(self, priority: int | None) -> None:
+        """From inside the heartbeat thread (on Linux, sched_setscheduler(0) is this thread only)."""
+        try:
+            if priority is None:
+                if os.sched_getscheduler(0) != os.SCHED_OTHER:
+                    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                return
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            except PermissionError:  # an RLIMIT_RTPRIO that allows the loop's priority only
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, priority - 1)))
+                log.warning("can: the master heartbeat runs at SCHED_FIFO %d, not %d (refused)", max(1, priority - 1), priority)
+        except (AttributeError, OSError) as exc:
+            log.warning("can: the master heartbeat thread stays under its scheduler (SCHED_FIFO %s refused: %s)", priority, exc)
+
+    def _follow_caller_priority(self) -> None:
+        """The heartbeat's priority from the calling thread's (the loop's); the heartbeat thread
+        applies it itself at its next wake-up."""
+        self._hb_priority = fifo_priority_for_heartbeat()
 
     # ---- set-up with canopen ------------------------------------------------------------------
     def _object_dictionary(self):
@@ -315,15 +468,18 @@ class CanDriver(Driver):
         self._configure_pdo(node, 0x1400, 0x1600, 0x200 + n, trans, RPDO1_MAP)
         self._configure_pdo(node, 0x1800, 0x1A00, 0x180 + n, TRANS_EVERY_SYNC, TPDO1_MAP)
         self._sdo_write_checked(node, 0x1017, None, s["drive_heartbeat_ms"])
-        self._sdo_write_checked(node, 0x1016, 1, (s["master_node_id"] << 16) | s["drive_consumer_timeout_ms"])
+        self._sdo_write_checked(node, 0x1016, 1, (s["master_node_id"] << 16) | self.timing.consumer_ms)
         self._sdo_write_checked(node, 0x6007, None, s["abort_connection_option"])
-        self.network.notifier.stop(1.0)  # from here on the loop's thread owns the receive path
-        self.network.notifier = None
+        notifier, self.network.notifier = self.network.notifier, None
+        notifier.stop(1.0)  # from here on the loop's thread owns the receive path
+        if any(isinstance(r, threading.Thread) and r.is_alive() for r in getattr(notifier, "_readers", ())):
+            raise DriverError("can: canopen's notifier thread did not stop after the set-up")
         node.nmt.state = "OPERATIONAL"
 
     # ---- Driver hooks -------------------------------------------------------------------------
     def _open_hw(self) -> None:
         s = self.s
+        self.timing = watchdog_timing(s, self.watchdog_s, self.period_s)  # refused before the bus is touched
         od = self._object_dictionary()
         try:
             self.bus = can.Bus(interface=s["interface"], channel=s["channel"], bitrate=s["bitrate"])
@@ -336,6 +492,8 @@ class CanDriver(Driver):
                 self.sim_node = SimulatedDrive(s["eds"], self.node_id, s["interface"], s["channel"], self.stage_params,
                                                s["rated_current_amperes"]).start()
             self._set_up(od)
+            self._follow_caller_priority()
+            self._last_call = time.monotonic()
             self._hb_stop.clear()
             self._hb_thread = threading.Thread(target=self._heartbeat, daemon=True, name="can-master-heartbeat")
             self._hb_thread.start()
@@ -351,23 +509,29 @@ class CanDriver(Driver):
             raise
 
     def _await_drive_heartbeat(self) -> None:
-        """The drive's first heartbeat after 0x1017 was set: a drive that sends none would read as
-        'heartbeat lost' in every cycle, so it is refused here instead."""
+        """The drive's first heartbeat after 0x1017 was set, saying NMT operational: a drive that
+        sends none would read as 'heartbeat lost' in every cycle, so it is refused here instead.
+        (A heartbeat sent just before the drive took the NMT start still says pre-operational: the
+        next one is waited for, rather than reported as a fault in the first cycles.)"""
         wait_s = 3 * self.s["drive_heartbeat_ms"] / 1000.0 + 0.1
         give_up = time.monotonic() + wait_s
-        while self._drive_nmt is None and time.monotonic() < give_up:
+        while self._drive_nmt != NMT_OPERATIONAL and time.monotonic() < give_up:
             msg = self.bus.recv(max(0.0, give_up - time.monotonic()))
             if msg is not None:
                 self._take(msg)
         if self._drive_nmt is None:
             raise DriverError(f"can: no heartbeat from drive node {self.node_id} within {wait_s * 1e3:.0f} ms of setting "
                               f"0x1017 to {self.s['drive_heartbeat_ms']} ms")
+        if self._drive_nmt != NMT_OPERATIONAL:
+            raise DriverError(f"can: drive node {self.node_id} did not start: its heartbeat says NMT "
+                              f"{HEARTBEAT_STATES.get(self._drive_nmt, hex(self._drive_nmt))}, not operational")
 
     def _enable_hw(self, on: bool) -> None:
         if self.bus is None:
             return
         self._want_enabled = on
         if on:
+            self._follow_caller_priority()  # the daemon's loop enables after `realtime.apply`, opened before it
             if self.errors or state_of(self.statusword) in ("fault", "fault reaction active"):
                 raise DriverError(f"can: drive node {self.node_id} is faulted (statusword 0x{self.statusword:04X}"
                                   f"{self._error_text()}); not enabling")

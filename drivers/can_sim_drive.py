@@ -26,6 +26,11 @@ local node does not provide is here:
   EMCY with error register 0 and sets statusword bit 7, without a state change.  A fault reset
   that succeeds sends EMCY 0x0000.
 
+**Records** (for tests and benchmarks, on the drive's own clock): `last_rpdo_at`, when it last took
+an RPDO1; `torque_offs`, (last RPDO1 taken, moment the current went from non-zero to 0) for every
+time it did; `heartbeat_lapses`, (last heartbeat of the master, moment the lapse was found) for
+every consumer time-out.
+
 Quick stop (transition 11) with option code 0x605A 1–4 ends in *switch on disabled* at once (the
 torque is off; a real drive would ramp first), 5–8 stays in *quick stop active*.
 """
@@ -34,6 +39,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from enum import Enum
 
 import can
@@ -116,6 +122,9 @@ class SimulatedDrive:
         self._master_hb_last: float | None = None
         self._master_hb_lost = False
         self._subscribed: dict[str, int] = {}
+        self.last_rpdo_at: float | None = None
+        self.torque_offs: deque[tuple[float | None, float]] = deque(maxlen=10_000)  # (bounded: a long simulated run)
+        self.heartbeat_lapses: deque[tuple[float, float]] = deque(maxlen=10_000)
         self.network = canopen.Network(can.Bus(interface=interface, channel=channel))
         self.node = canopen.LocalNode(node_id, eds)
         self.od = self.node.object_dictionary
@@ -266,7 +275,12 @@ class SimulatedDrive:
         limit = self.value(0x6072)
         permille = max(-limit, min(limit, permille))
         self._store(0x6077, 0, permille)
-        self.stage.set_current(permille / 1000.0 * self.rated_current_a)
+        self._set_current(permille / 1000.0 * self.rated_current_a)
+
+    def _set_current(self, amperes: float) -> None:
+        if amperes == 0.0 and self.stage.current != 0.0:
+            self.torque_offs.append((self.last_rpdo_at, self.clock()))
+        self.stage.set_current(amperes)
 
     def _abort_connection(self, heartbeat: bool) -> None:
         """The action of 0x6007 on a lost master (heartbeat) or on leaving NMT operational."""
@@ -290,7 +304,7 @@ class SimulatedDrive:
             # torque off before the new state can be seen, as a drive's power stage goes off
             # before its statusword says so
             self.stage.advance_to(self.clock())
-            self.stage.set_current(0.0)
+            self._set_current(0.0)
         self.state = nxt
         self._publish()
 
@@ -337,6 +351,7 @@ class SimulatedDrive:
                 self._take_rpdo(bytes(data))
 
     def _take_rpdo(self, data: bytes) -> None:
+        self.last_rpdo_at = self.clock()
         offset = 0
         for index, sub, bits in self._mapping(0x1600):
             raw = data[offset // 8: (offset + bits) // 8]
@@ -387,6 +402,7 @@ class SimulatedDrive:
                 if (self._master_hb_last is not None and not self._master_hb_lost and consumer_ms
                         and self.clock() - self._master_hb_last > consumer_ms / 1000.0):
                     self._master_hb_lost = True
+                    self.heartbeat_lapses.append((self._master_hb_last, self.clock()))
                     self._abort_connection(heartbeat=True)
                 self._apply_torque()
 

@@ -46,6 +46,9 @@ import time
 from .base import DriverError
 
 PRIORITY_ABOVE_LOOP = 5
+# The stage acts this much before watchdog_s, to absorb its own wake-up latency: the 0 A is
+# then written within watchdog_s of the last write (bench-watchdog measures it).
+WAKE_MARGIN_S = 0.001
 DA_LOG_FLUSH_S = 1.0
 START_TIMEOUT_S = 15.0
 READ_TIMEOUT_S = 0.05
@@ -124,13 +127,14 @@ def serve(device, sock: socket.socket, watchdog_s: float, da_log: _DaLog, clock=
     out_a = 0.0
     last_feed = clock()
     trips = 0
+    limit_s = max(watchdog_s - WAKE_MARGIN_S, watchdog_s / 2)
     poller = select.poll()
     poller.register(sock, select.POLLIN)
     while True:
-        timeout_ms = None if out_a == 0.0 else max(0.0, (last_feed + watchdog_s - clock()) * 1e3)
+        timeout_ms = None if out_a == 0.0 else max(0.0, (last_feed + limit_s - clock()) * 1e3)
         if not poller.poll(timeout_ms):
             now = clock()
-            if out_a != 0.0 and now - last_feed >= watchdog_s:
+            if out_a != 0.0 and now - last_feed >= limit_s:
                 device.write(0.0, now)
                 da_log.add(now, 0.0, "watchdog")
                 trips += 1

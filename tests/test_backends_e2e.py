@@ -11,6 +11,12 @@ from khe_stage.daemon.plant.service import make_plant_loop
 EDS = str(Path(__file__).resolve().parent.parent / "config" / "cia402-drive.eds")
 
 
+# The simulated drive runs in the loop's own process here, its threads under the same GIL as the
+# loop's: a 100 ms watchdog (a 33 ms heartbeat consumer) for them.  The default 30 ms, with the
+# drive in a process of its own as on a real bus, is measured by tools/bench_watchdog_can.py.
+IN_PROCESS_DRIVE = {"watchdog_ms": 100}
+
+
 def run(cfg_path, tmp_path, seconds):
     loop, log = make_plant_loop(config.load(cfg_path), tmp_path / "log.csv")
     try:
@@ -40,7 +46,7 @@ def test_closed_loop_on_the_can_back_end(tmp_path, keyset):
         tmp_path, keyset=keyset,
         driver={"name": "can", "can": {"interface": "virtual", "channel": "loop-e2e", "simulate_drive": True, "reply_timeout_s": 0.004,
                                        "eds": EDS}},
-        reference={"profile": "steps", "steps": [[0.0, 0.01]], "duration_s": 3.0},
+        reference={"profile": "steps", "steps": [[0.0, 0.01]], "duration_s": 3.0}, daemon=IN_PROCESS_DRIVE,
     )
     ctl = start_controller(tmp_path, cfg_path)
     try:
@@ -61,7 +67,7 @@ def test_a_drive_fault_in_the_running_loop_zeroes_then_resets_by_the_standard(tm
     """EMCY at 1 s: 0 A from the next sample; under resume the loop has the drive reset at once,
     under latch only after the re-arm at 2 s; then the loop controls again."""
     cfg_path = write_config(
-        tmp_path, keyset=keyset, daemon={"on_fault": on_fault},
+        tmp_path, keyset=keyset, daemon={"on_fault": on_fault, **IN_PROCESS_DRIVE},
         driver={"name": "can", "can": {"interface": "virtual", "channel": f"loop-fault-{on_fault}", "simulate_drive": True,
                                        "reply_timeout_s": 0.004, "eds": EDS}},
         reference={"profile": "steps", "steps": [[0.0, 0.01]], "duration_s": 3.5},

@@ -1,6 +1,8 @@
 """The CiA 402 back end against the independent simulated drive (a canopen LocalNode) on
 python-can's virtual bus; and the simulated drive itself against the standard's state table."""
 import itertools
+import os
+import threading
 import time
 from pathlib import Path
 
@@ -9,10 +11,20 @@ import pytest
 
 from khe_stage.daemon.ops import config
 from khe_stage.drivers import DriverError, create
+from khe_stage.drivers.can_drive import next_deadline, watchdog_timing
 from khe_stage.drivers.can_sim_drive import SimulatedDrive
 
 EDS = str(Path(__file__).resolve().parent.parent / "config" / "cia402-drive.eds")
 _ids = itertools.count()
+# Tests that stand a current run at daemon.watchdog_ms = 100 (consumer 33 ms, heartbeat every
+# 11 ms): a heartbeat thread that a loaded shared machine delays by 15 ms must not stop their
+# drive, which runs in this process.  The derivations are tested at the default, 30 ms, whose
+# 10 ms consumer `tools/bench_watchdog_can.py` measures with the drive in a process of its own.
+WATCHDOG_S = 0.1
+
+
+def make(sec, watchdog_s=WATCHDOG_S, **kw):
+    return create(sec, watchdog_s=watchdog_s, **kw)
 
 
 def section(simulate=True, **kw):
@@ -43,7 +55,7 @@ def cycles(drv, n, amperes):
 
 @pytest.fixture
 def enabled():
-    drv = create(section())
+    drv = make(section())
     drv.open()
     drv.enable()
     yield drv, drv.sim_node
@@ -52,7 +64,7 @@ def enabled():
 
 # ---- set-up ---------------------------------------------------------------------------------------
 def test_open_configures_every_object_by_sdo_and_reads_it_back():
-    drv = create(section(), period_s=0.01)
+    drv = create(section(), period_s=0.01)  # daemon.watchdog_ms at its default, 30 ms
     with drv:
         node = drv.sim_node
         v = node.value
@@ -60,7 +72,7 @@ def test_open_configures_every_object_by_sdo_and_reads_it_back():
         assert (v(0x1005), v(0x1006)) == (0x80, 10_000)  # SYNC on 0x080, period 10 ms in µs
         assert (v(0x1400, 1), v(0x1400, 2), v(0x1600, 0), v(0x1600, 1), v(0x1600, 2)) == (0x201, 255, 2, 0x60400010, 0x60710010)
         assert (v(0x1800, 1), v(0x1800, 2), v(0x1A00, 0), v(0x1A00, 1), v(0x1A00, 2)) == (0x181, 1, 2, 0x60410010, 0x60640020)
-        assert v(0x1017) == 50 and v(0x1016, 1) == (127 << 16) | 100 and v(0x6007) == 2
+        assert v(0x1017) == 50 and v(0x1016, 1) == (127 << 16) | 10 and v(0x6007) == 2  # consumer: a third of the watchdog
         assert node.nmt_state == "OPERATIONAL" and node.state.name == "READY_TO_SWITCH_ON" and node.stage.current == 0.0
         assert drv.network.notifier is None  # canopen's notifier served the set-up only
     assert node.stage.current == 0.0
@@ -76,7 +88,7 @@ def test_enable_walks_shutdown_switch_on_enable_operation_and_torque_acts_on_rec
 
 
 def test_a_drive_that_applies_rpdos_at_sync_gets_its_own_sync_after_every_write():
-    drv = create(section(rpdo_applies="at_sync"))
+    drv = make(section(rpdo_applies="at_sync"))
     with drv:
         node = drv.sim_node
         assert node.value(0x1400, 2) == 1
@@ -88,7 +100,7 @@ def test_a_drive_that_applies_rpdos_at_sync_gets_its_own_sync_after_every_write(
 
 
 def test_position_moves_with_current_and_survives_int32_wrap():
-    drv = create(section(counts_per_rev=2**24, lead_m=0.001))  # int32 wraps at 0.128 m here
+    drv = make(section(counts_per_rev=2**24, lead_m=0.001))  # int32 wraps at 0.128 m here
     with drv:
         drv.enable()
         drv.write_current_a(2.0)
@@ -225,28 +237,201 @@ def test_a_lost_drive_heartbeat_is_a_fault(enabled):
     assert any(f.what.startswith("drive heartbeat lost") for f in seen[-1])
 
 
-def test_the_drive_stops_by_itself_when_the_loop_stalls_with_a_current_standing(enabled):
-    drv, node = enabled
-    cycles(drv, 3, 0.6)
-    assert node.stage.current == pytest.approx(0.6)
-    t0 = time.monotonic()  # no call: past loop_stall_s (50 ms) the heartbeat stops; 100 ms later the drive acts
-    # 0x6007 = 2: disable voltage, torque off (read together: the drive's own thread acts)
-    assert eventually(lambda: node.state.name == "SWITCH_ON_DISABLED" and node.stage.current == 0.0, 2.0)
-    assert time.monotonic() - t0 >= 0.1  # not before the consumer time ran out
-    seen = cycles(drv, 3, 0.6)
-    assert any("left operation enabled" in f.what for f in seen[-1])
-    drv.reset_faults()  # the heartbeat is back; the walk enables again
-    assert eventually(lambda: not cycles(drv, 1, 0.6)[0] and node.state.name == "OPERATION_ENABLED", 2.0)
-
-
 def test_an_idle_driver_keeps_the_drive_alive_and_a_dead_process_does_not():
-    drv = create(section())
+    drv = make(section())
     with drv:
         node = drv.sim_node
         time.sleep(0.4)  # open, not enabled, nobody calling: 0 A stands, so the heartbeat goes on
         assert node.state.name == "READY_TO_SWITCH_ON" and not node._master_hb_lost
         drv._hb_stop.set()  # the process is gone: no more heartbeats
         assert eventually(lambda: node._master_hb_lost and node.state.name == "SWITCH_ON_DISABLED")
+
+
+# ---- the drive's heartbeat consumer is the output watchdog (issue 21) ----------------------------
+@pytest.mark.parametrize("watchdog_ms, period_s, consumer_ms, stall_ms, heartbeat_ms", [
+    (30.0, 0.01, 10, 20.0, 10 / 3),  # the defaults: C = ⌊W/3⌋, S = W − C, P = C/3
+    (100.0, 0.01, 33, 50.0, 11.0),  # S = driver.can.loop_stall_s, below W − C = 67 ms
+    (1000.0, 0.01, 100, 50.0, 20.0),  # the configured keys cap all three
+    (31.0, 0.01, 10, 21.0, 10 / 3),  # S takes what C leaves of W
+    (9.0, 0.002, 3, 6.0, 1.0),  # a 2 ms loop
+])
+def test_open_writes_a_consumer_time_within_the_watchdog_and_a_heartbeat_of_at_most_a_third_of_it(
+        watchdog_ms, period_s, consumer_ms, stall_ms, heartbeat_ms):
+    sec = section()
+    drv = create(sec, period_s=period_s, watchdog_s=watchdog_ms / 1000)
+    with drv:
+        node = drv.sim_node
+        written = node.value(0x1016, 1)
+        assert written >> 16 == 127 and written & 0xFFFF == consumer_ms <= watchdog_ms
+        t = drv.timing
+        assert (t.consumer_ms, t.stall_s * 1e3, t.heartbeat_s * 1e3) == pytest.approx((consumer_ms, stall_ms, heartbeat_ms))
+        assert t.heartbeat_s * 3 <= t.consumer_ms / 1000 + 1e-12  # P ≤ C/3
+        assert t.bound_s <= watchdog_ms / 1000 + 1e-12 and t.stall_s >= 2 * period_s - 1e-12  # S + C ≤ W, S ≥ 2 Ts
+
+
+def test_the_heartbeat_waits_for_absolute_deadlines_a_period_apart():
+    """What the heartbeat thread waits for, each time: never more than P (so a heartbeat at least
+    every P while it is on time), a blocking wait every time (a positive timeout: no spinning)."""
+    class Recording(threading.Event):
+        waits = []
+
+        def wait(self, timeout=None):
+            self.waits.append(timeout)
+            return super().wait(timeout)
+
+    drv = create(section(), period_s=0.01)
+    drv._hb_stop = Recording()
+    with drv:
+        assert eventually(lambda: len(Recording.waits) >= 10, 5.0)
+        period = drv.timing.heartbeat_s
+        assert period == pytest.approx(0.01 / 3) and all(0 < w <= period + 1e-4 for w in list(Recording.waits))
+
+
+def test_a_late_heartbeat_goes_to_the_next_deadline_without_a_burst():
+    assert next_deadline(1.000, 1.001, 0.005) == pytest.approx(1.005)  # on time: one period on
+    assert next_deadline(1.000, 1.0051, 0.005) == pytest.approx(1.010)  # woken late: the next grid point after now
+    assert next_deadline(1.000, 1.250, 0.005) == pytest.approx(1.255)  # a stopped process: not 50 heartbeats at once
+    assert next_deadline(1.000, 1.005, 0.005) > 1.005
+
+
+@pytest.mark.parametrize("watchdog_ms, period_s, keys, names", [
+    (25.0, 0.01, {}, r"daemon\.watchdog_ms \(25 ms\) is too short for controller\.Ts \(10 ms\).*driver\.can\.loop_stall_s.*"
+                     r"set daemon\.watchdog_ms ≥ 30 ms"),
+    (30.0, 0.02, {}, r"daemon\.watchdog_ms \(30 ms\) is too short for controller\.Ts \(20 ms\).*≥ 60 ms"),
+    (30.0, 0.01, {"drive_consumer_timeout_ms": 10}, None),  # C = 10, S = 20: fine
+    (30.0, 0.01, {"loop_stall_s": 0.012}, r"driver\.can\.loop_stall_s \(12 ms\) is below 2 × controller\.Ts \(20 ms\)"),
+    (5.0, 0.001, {}, r"daemon\.watchdog_ms \(5 ms\) and driver\.can\.drive_consumer_timeout_ms \(100 ms\) .* consumer time of 1 ms"),
+    (30.0, 0.01, {"drive_consumer_timeout_ms": 2}, r"driver\.can\.drive_consumer_timeout_ms \(2 ms\)"),
+    (30.0, 0.01, {"abort_connection_option": 0}, r"driver\.can\.abort_connection_option is 0 .*daemon\.watchdog_ms \(30 ms\)"),
+], ids=["watchdog-short", "period-long", "short-consumer-ok", "stall-short", "watchdog-tiny", "consumer-tiny", "no-abort-action"])
+def test_a_configuration_that_cannot_meet_the_watchdog_is_refused_naming_the_keys(watchdog_ms, period_s, keys, names):
+    sec = section(simulate=False, **keys)  # no drive at all: the refusal comes before the bus is touched
+    if names is None:
+        t = watchdog_timing(sec["can"], watchdog_ms / 1000, period_s)
+        assert (t.consumer_ms, t.stall_s) == (10, pytest.approx(0.020)) and t.bound_s <= watchdog_ms / 1000
+        return
+    with pytest.raises(DriverError, match=names) as e:
+        create(sec, period_s=period_s, watchdog_s=watchdog_ms / 1000).open()
+    assert "\n" not in str(e.value) and "no SDO answer" not in str(e.value)
+
+
+def test_a_stalled_loop_with_a_current_standing_is_stopped_by_the_drives_consumer():
+    # watchdog 100 ms: C = 33 ms, S = 50 ms (the defaults' 10 ms consumer is left to the benchmark, whose
+    # drive runs in a process of its own: in this one, a loaded machine delays its heartbeat thread)
+    drv = make(section(), period_s=0.01)
+    with drv:
+        node = drv.sim_node
+        drv.enable()
+        cycles(drv, 3, 0.6)
+        assert node.stage.current == pytest.approx(0.6) and not node.heartbeat_lapses
+        # the loop stalls here: no read, no write, the process alive
+        consumer_s = node.value(0x1016, 1) & 0xFFFF
+        assert consumer_s == drv.timing.consumer_ms == 33
+        consumer_s /= 1000
+        assert eventually(lambda: node.heartbeat_lapses and node.stage.current == 0.0, 2.0)
+        last_heartbeat, found_at = node.heartbeat_lapses[-1]
+        before_off, off_at = node.torque_offs[-1]
+        # 0x6007 = 2: disable voltage; not before the consumer time ran out since our last heartbeat
+        assert node.state.name == "SWITCH_ON_DISABLED" and len(node.heartbeat_lapses) == 1
+        assert found_at - last_heartbeat > consumer_s and off_at >= found_at and off_at - last_heartbeat > consumer_s
+        assert before_off == node.last_rpdo_at  # no torque command reached the drive after the stall began
+        assert drv._hb_thread.is_alive()  # the thread lives: the stall gate, not a dead process, stopped it
+        time.sleep(3 * consumer_s)
+        assert node._master_hb_last == last_heartbeat  # and while the stall lasts it stays stopped
+        seen = cycles(drv, 3, 0.6)  # the loop is back: the heartbeat with it, and the driver sees what happened
+        assert any("left operation enabled" in f.what for f in seen[-1])
+        drv.reset_faults()
+        assert eventually(lambda: not cycles(drv, 1, 0.6)[0] and node.state.name == "OPERATION_ENABLED", 2.0)
+
+
+def _fifo_permitted() -> bool:
+    ok = []
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))  # this thread only (Linux)
+            ok.append(True)
+        except (AttributeError, OSError):
+            pass
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return bool(ok)
+
+
+needs_fifo = pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO is not permitted here")
+
+
+def in_thread(fn, fifo_priority=None):
+    """fn() in a thread of its own, under SCHED_FIFO at ``fifo_priority`` when given (the thread
+    only: the test process stays as it is); its result, or its exception raised here."""
+    out = {}
+
+    def run():
+        try:
+            if fifo_priority is not None:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            out["tid"] = threading.get_native_id()
+            out["value"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the test's thread
+            out["error"] = exc
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join(10)
+    if "error" in out:
+        raise out["error"]
+    return out["value"], out["tid"]
+
+
+def policy(tid):
+    return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+
+
+def cpu_seconds(tid):
+    fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+@needs_fifo
+@pytest.mark.parametrize("loop_priority, heartbeat_priority", [(10, 11), (99, 99)])
+def test_the_heartbeat_thread_runs_fifo_above_a_fifo_opener_and_is_the_only_thread_left(lone_drive, loop_priority,
+                                                                                        heartbeat_priority):
+    sec, node = lone_drive
+    before = {int(t) for t in os.listdir("/proc/self/task")}
+    drv, opener = in_thread(lambda: make(sec).open(), loop_priority)
+    try:
+        hb = drv._hb_thread.native_id
+        assert eventually(lambda: policy(hb) == (os.SCHED_FIFO, heartbeat_priority))
+        assert policy(threading.get_native_id())[0] == os.SCHED_OTHER  # the test's own thread was left alone
+        # every thread that appeared while the driver opened, but the drive's own (its heartbeat
+        # sender, restarted when 0x1017 was written): only the heartbeat; canopen's notifier is gone
+        drive_threads = {node.node.nmt._send_task._task.thread.native_id}
+        new = {int(t) for t in os.listdir("/proc/self/task")} - before - {opener} - drive_threads
+        assert new == {hb} and drv.network.notifier is None
+        c0 = cpu_seconds(hb)
+        time.sleep(0.5)  # 30 heartbeats: blocking waits use next to no CPU (a spinning thread: 0.5 s)
+        assert cpu_seconds(hb) - c0 < 0.1
+    finally:
+        drv.close()
+
+
+@needs_fifo
+def test_the_heartbeat_thread_follows_the_thread_that_enables(lone_drive):
+    """The daemon opens the driver before `realtime.apply` and enables it from the loop after:
+    the heartbeat thread takes the loop's priority + 1 then, and leaves it with a SCHED_OTHER caller."""
+    sec, node = lone_drive
+    drv = make(sec).open()
+    try:
+        hb = drv._hb_thread.native_id
+        assert policy(hb)[0] == os.SCHED_OTHER
+        in_thread(drv.enable, 20)
+        assert eventually(lambda: policy(hb) == (os.SCHED_FIFO, 21))
+        drv.enable()  # from this SCHED_OTHER thread
+        assert eventually(lambda: policy(hb)[0] == os.SCHED_OTHER)
+    finally:
+        drv.close()
 
 
 def test_zero_output_needs_no_set_up(enabled):

@@ -68,21 +68,20 @@ def test_rerunning_into_the_same_out_folder_never_mixes_two_runs(tmp_path):
     from khe_stage.tools.run_cmd import run_folder
 
     out = tmp_path / "out"
-    assert run_folder(out) == out  # nothing there yet
-    out.mkdir()
-    (out / "summary.json").write_text("{}")
-    assert run_folder(out) == out / "run-2"
-    (out / "run-2").mkdir()
+    assert run_folder(out) == out and (out / "run.json").exists()  # nothing there yet: claimed
+    assert run_folder(out) == out / "run-2"  # claimed by the first, even before it wrote a file
+    (out / "run-2" / "run.json").unlink()
+    (out / "run-2" / "summary.json").write_text("{}")  # a run from before run.json existed
     assert run_folder(out) == out / "run-3"
     (out / "log.csv").write_text("k\n")
     (out / "log.csv.1").write_text("k\n")
     (out / "notes.txt").write_text("mine")
     assert run_folder(out, force=True) == out
-    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "run-2"]  # the run's files only
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "run-2", "run-3", "run.json"]  # the run's files only, claimed anew
     # the command says where a rerun went
     cfg = write_config(tmp_path)
     (out / "summary.json").write_text("{}")
     r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "run", "--config", str(cfg), "--out", str(out),
                         "--duration", "0.3"], capture_output=True, text=True, timeout=120)
-    assert f"this one goes to {out / 'run-3'}" in r.stderr and (out / "run-3" / "summary.json").exists()
+    assert f"this one goes to {out / 'run-4'}" in r.stderr and (out / "run-4" / "summary.json").exists()
     assert (out / "summary.json").read_text() == "{}"  # the earlier run is untouched

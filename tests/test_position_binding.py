@@ -49,12 +49,14 @@ def run(tmp_path, keyset, rule, check: bool, only_y=False):
 
 
 # Cycle K's pre-evaluation (its known columns 1…6) is the first exchange the rule hits, so the
-# cycle is zeroed from its sample on and its y column is never sent: what is named is there.
+# cycle is zeroed from its sample on; its y column is still sent and checked (0 A all the same),
+# so what the rule does to it is named too (issue 21, point 6b).
 CASES = [
     # the u row and e(t)'s row swap labels: both rows named, nothing else
     ({"kind": "psi_relabel_rows", "rows": [6, 1]}, lambda named: {i for i, j, t in named} == {1, 6}),
     # r's column relabelled as y's: the controller multiplies r̄ by Φ's column 7; column 6 is named
-    ({"kind": "xi_relabel_cols", "columns": [7, 6]}, lambda named: {j for i, j, t in named} == {6}),
+    # (and in the y column's request, y's own column relabelled as r's: column 7)
+    ({"kind": "xi_relabel_cols", "columns": [7, 6]}, lambda named: {j for i, j, t in named} == {6, 7}),
     # d̂ and r swap places in the request: columns 5 and 6 are named
     ({"kind": "xi_swap", "columns": [5, 6]}, lambda named: {j for i, j, t in named} == {5, 6}),
 ]
@@ -75,7 +77,8 @@ def test_the_consistency_check_catches_it_names_the_components_and_zeroes(tmp_pa
     assert rec.fault.kind is FaultKind.CONSISTENCY and rec.first_write_a == 0.0 and rec.u_a == 0.0  # 0 A from the start
     named = {(c.i, c.j, c.theta) for c in rec.bottoms}
     assert some_named(named) and all(c.where == "consistency" for c in rec.bottoms)
-    assert (rec.fault.phase, rec.fault.components) == (Phase.PRE, tuple(sorted(rec.bottoms, key=lambda c: (c.i, c.j, c.theta))))
+    assert rec.fault.phase is Phase.PRE and rec.fault.components  # the pre-evaluation's, first
+    assert {c for f in rec.faults for c in f.components} == set(rec.bottoms)  # every named one is in a fault
     assert not any(r.faults for k, r in recs.items() if k > K + 1)  # and the loop goes on
     assert all(d["kind"] == "consistency" for d in summary["detections"])
 
@@ -109,4 +112,4 @@ def test_every_matching_mitm_rule_applies_in_file_order(keyset):
     _, frames = mitm._reply(protocol.frame(protocol.EVAL_PART, seq, payload)[:12], payload, {seq: ([6], False)}, 0.0)
     got = protocol.unpack_part(frames[0][12:], 1, pk.width).rows[5][0][1]
     assert got.eps == out[5][0][1].eps * 15 % pk.p  # both rules, λ = 3 · 5
-    assert mitm.applied == [(K, "psi_eps"), (K, "psi_eps")]  # and only what acted is recorded
+    assert list(mitm.applied) == [(K, "psi_eps"), (K, "psi_eps")]  # and only what acted is recorded

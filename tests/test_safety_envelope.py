@@ -17,6 +17,7 @@ import pytest
 from helpers import rows_of, write_config
 from khe_stage.daemon.ops import config, realtime
 from khe_stage.daemon.ops.shutdown import StopRequested, StopSignals
+from khe_stage.drivers import output_stage
 from khe_stage.tools import run_cmd
 
 CLI = [sys.executable, "-m", "khe_stage.tools.cli"]
@@ -125,7 +126,7 @@ def test_sim_board_zeroes_a_current_the_stopped_loop_left(tmp_path, how):
     zero = next(r for r in rows if r[2] == "watchdog")
     assert loop_rows[-1][1] == pytest.approx(0.8, abs=1e-3) and zero[1] == 0.0
     if how == signal.SIGSTOP:  # the feed stopped: the watchdog waited its time, not less
-        assert zero[0] - loop_rows[-1][0] >= 0.030
+        assert zero[0] - loop_rows[-1][0] >= 0.030 - output_stage.WAKE_MARGIN_S
     # and nothing but 0 A after it, from anyone
     assert all(r[1] == 0.0 for r in rows[rows.index(zero):])
 
@@ -143,7 +144,7 @@ def test_pex_output_stage_zeroes_the_da_board_for_a_stopped_loop(tmp_path, stub)
         p.wait()
     live = [c for c in codes if c[1] != zero_code]
     assert live, "the held current never reached the board"
-    assert codes[-1][1] == zero_code and codes[-1][0] - live[-1][0] >= 0.030
+    assert codes[-1][1] == zero_code and codes[-1][0] - live[-1][0] >= 0.030 - output_stage.WAKE_MARGIN_S
 
 
 def test_only_one_process_opens_the_da_board(tmp_path, stub):
@@ -378,3 +379,19 @@ def test_a_controller_whose_enc_phi_file_changed_says_so_once(tmp_path, keyset, 
     server._check_enc_phi_file()
     server._check_enc_phi_file()
     assert caplog.text.count("changed on disk") == 1
+
+
+# ---- the fault-injection proxy keeps bounded memory -------------------------------------------
+def test_mitm_records_only_what_a_replay_needs_and_keeps_a_bounded_history():
+    from khe_stage.daemon.net import protocol
+    from khe_stage.tools import mitm
+
+    proxy = mitm.Mitm("unix:/nonexistent", "unix:/nonexistent", [{"kind": "drop", "t0_s": 0.0},
+                                                                 {"kind": "replay", "source_cycle": 3, "t0_s": 1e9}])
+    n = mitm.APPLIED_KEPT + 5000
+    for k in range(n):
+        for seq in protocol.seq_of(k, False, 0), protocol.seq_of(k, True, 0):
+            frame = protocol.frame(protocol.EVAL_PART, seq, b"\x00" * 40)
+            assert proxy._reply(frame[:12], frame[12:], {}, 0.0)[1] == []  # dropped
+    assert set(proxy.recorded) == {(3, 0), (3, 1)}  # only the replay's source cycle
+    assert len(proxy.applied) == mitm.APPLIED_KEPT and proxy.applied_counts == {"drop": 2 * n}

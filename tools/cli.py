@@ -25,6 +25,7 @@ COMMANDS = {
     "bench-metrics": ("bench_metrics", "add_arguments", "main", "cost of the metric updates on the loop's thread, with and without a scraper"),
     "bench-wakeup": ("bench_wakeup", "add_arguments", "main", "how late this machine wakes a blocked vs a spinning process (choice of realtime.wait)"),
     "bench-can": ("bench_can", "add_arguments", "main", "SYNC → TPDO round trip: the CAN driver's direct receive path vs canopen's notifier"),
+    "bench-watchdog": ("bench_watchdog", "add_arguments", "main", "SIGSTOP a running loop with a current standing: how long until the output stage's watchdog writes 0 A"),
     "bench-link": ("bench_link", "add_arguments", "main", "reply times of the controller over a Unix socket and over TCP, side by side"),
     "experiment": ("experiment", "add_arguments", "main", "the paper's experiments on the simulated stage, with figures and report.md"),
     "attack": ("attack", "add_arguments", "main", "EXPERIMENT ONLY: falsify an Enc(Φ̄) component through the controller's attack interface"),

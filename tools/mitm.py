@@ -28,6 +28,7 @@ rule that changed a frame.  Local sockets only; this is a test instrument, not a
 """
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import queue
@@ -41,6 +42,7 @@ from khe_stage.daemon.khe.types import BOTTOM
 from khe_stage.daemon.net import address, protocol
 
 log = logging.getLogger("khe_stage.mitm")
+APPLIED_KEPT = 10_000
 
 REQUEST_RULES = ("xi_eps", "xi_replace", "xi_relabel_cols", "xi_swap")
 REPLY_RULES = ("psi_eps", "psi_relabel_rows", "psi_withhold_state", "drop", "delay", "replay")
@@ -77,11 +79,20 @@ class Mitm:
         self.Ts = Ts
         self.pk = pk
         self.m, self.n = m, n
-        self.recorded: dict = {}  # (cycle, seq parity) -> [reply frames]
-        self.applied: list = []  # (cycle, rule kind) actually applied, for tests and reports
+        # Only the cycles a replay rule names are recorded, and only the latest APPLIED_KEPT
+        # applications are kept (with a count per kind): a proxy running for hours keeps
+        # bounded memory.
+        self._record_cycles = {r["source_cycle"] for r in self.rules if r["kind"] == "replay"}
+        self.recorded: dict = {}  # (cycle, seq parity) -> [reply frames], for those cycles only
+        self.applied: collections.deque = collections.deque(maxlen=APPLIED_KEPT)  # (cycle, rule kind) that acted
+        self.applied_counts: dict = {}
         self._stop = threading.Event()
         self._srv = None
         self.first_cycle = 0  # of the plant's current connection (from its HELLO)
+
+    def _applied(self, k, kind: str) -> None:
+        self.applied.append((k, kind))
+        self.applied_counts[kind] = self.applied_counts.get(kind, 0) + 1
 
     # ---- rules ----------------------------------------------------------------------------------
     def _active(self, seq: int, kinds):
@@ -125,7 +136,7 @@ class Mitm:
                     continue
                 qa, qb = cols.index(a), cols.index(b)
                 enc_xi[qa], enc_xi[qb] = enc_xi[qb], enc_xi[qa]
-            self.applied.append((k, kind))
+            self._applied(k, kind)
         return protocol.frame(ftype, seq, protocol.pack_eval(rows, cols, enc_xi, self.pk.width, by_column))
 
     def _reply(self, head: bytes, payload: bytes, cols_of: dict, arrived: float):
@@ -134,7 +145,7 @@ class Mitm:
         k = protocol.cycle_of_seq(seq, self.first_cycle)
         frame = head + payload
         due = arrived
-        if k is not None:
+        if k in self._record_cycles:
             self.recorded.setdefault((k, seq % 2), []).append(frame)
         rules = self._active(seq, REPLY_RULES)
         if not rules:
@@ -158,30 +169,30 @@ class Mitm:
                         pair[t] = pair[t]._replace(eps=pair[t].eps * r["lam"] % self.pk.p)
                         part.rows[i][q] = tuple(pair)
                         changed = True
-                        self.applied.append((k, kind))
+                        self._applied(k, kind)
             elif kind == "psi_relabel_rows" and part is not None:
                 a, b = (x - 1 for x in r["rows"])
                 if a in part.rows or b in part.rows:
                     part.rows = {(b if i == a else a if i == b else i): v for i, v in part.rows.items()}
                     changed = True
-                    self.applied.append((k, kind))
+                    self._applied(k, kind)
             elif kind == "psi_withhold_state":
                 if seq % 2 == 1 and ftype == protocol.EVAL_PART and part_index(frame) > 0:
-                    self.applied.append((k, kind))
+                    self._applied(k, kind)
                     return due, []
             elif kind == "drop":
-                self.applied.append((k, kind))
+                self._applied(k, kind)
                 return due, []
             elif kind == "delay":
                 due = arrived + r["seconds"]
-                self.applied.append((k, kind))
+                self._applied(k, kind)
             elif kind == "replay":
                 old = self.recorded.get((r["source_cycle"], seq % 2))
                 if old:
                     src = old[min(part_index(frame), len(old) - 1)]
                     frame = protocol.frame(protocol.HEADER.unpack(src[:12])[2], seq, src[12:])
                     part = None  # what follows applies to the replayed frame as it is
-                    self.applied.append((k, kind))
+                    self._applied(k, kind)
         if changed and part is not None:
             frame = protocol.frame(ftype, seq, protocol.pack_part(part.part, part.last, part.eval_bottoms, part.rows, self.pk.width))
         return due, [frame]
@@ -319,6 +330,13 @@ def main(args) -> int:
     pk = keyfiles.load_public_key(cfg["keys"]["public"])
     rules = load_rules(args.rules)
     m, n = design.Phi.shape
+    # On the loop's path, so with the loop's realtime settings (not its keep-awake processes: the
+    # daemon has those): every thread started below inherits SCHED_FIFO at the daemon's priority
+    # on its CPUs, so that the proxy adds no fault of its own to a fault-injection run.
+    from khe_stage.daemon.ops import realtime
+
+    realtime.apply(dict(cfg["daemon"]["realtime"], keep_awake=False, mlockall=False), "mitm")
+    realtime.bound_gil_handover()
     proxy = Mitm(args.listen, args.upstream, rules, cfg["controller"]["Ts"], pk, m, n).start()
     log.warning("MITM proxy %s -> %s with %d rules; SIGTERM or Ctrl-C stops", args.listen, args.upstream, len(rules))
     stop = threading.Event()
@@ -332,8 +350,5 @@ def main(args) -> int:
         pass
     proxy.stop()
     time.sleep(0.3)  # let the accept thread close and unlink the socket
-    kinds: dict = {}
-    for _, kind in proxy.applied:
-        kinds[kind] = kinds.get(kind, 0) + 1
-    log.warning("MITM stopped; rules applied: %s", kinds or "none")
+    log.warning("MITM stopped; rules applied: %s", proxy.applied_counts or "none")
     return 0

@@ -29,6 +29,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -175,7 +176,9 @@ class ServiceProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "khe_stage.tools.cli", *self.argv],
             stdout=self._log, stderr=subprocess.STDOUT, env=env, stdin=subprocess.DEVNULL,
-            preexec_fn=_die_with_parent(os.getpid()),
+            # PR_SET_PDEATHSIG fires when the *thread* that started the child ends: only from the
+            # main thread (which `run` is) is that the process's death
+            preexec_fn=_die_with_parent(os.getpid()) if threading.current_thread() is threading.main_thread() else None,
         )
         give_up = time.monotonic() + timeout_s
         try:

@@ -284,11 +284,11 @@ SCHEMA = Section(
                         "reply_timeout_s": Key("float", "wait for the drive's PDO after SYNC", 0.002, "s", min=1e-4),
                         "sdo_timeout_s": Key("float", "wait for an SDO answer", 0.5, "s", min=1e-3),
                         "master_node_id": Key("int", "node id whose heartbeat (0x700 + id) the daemon produces", 127, min=1, max=127),
-                        "master_heartbeat_ms": Key("int", "the daemon's heartbeat period", 20, "ms", min=1, max=65535),
+                        "master_heartbeat_ms": Key("int", "the daemon's heartbeat period, at most (at most a third of the consumer time is used)", 20, "ms", min=1, max=65535),
                         "loop_stall_s": Key("float", "while a current stands, the heartbeat stops when the loop has not called "
-                                            "the driver for this long", 0.05, "s", positive=True),
+                                            "the driver for this long, at most (with the consumer time within daemon.watchdog_ms)", 0.05, "s", positive=True),
                         "drive_consumer_timeout_ms": Key("int", "0x1016:01: the drive acts (0x6007) when our heartbeat is "
-                                                         "missing this long", 100, "ms", min=1, max=65535),
+                                                         "missing this long, at most (a third of daemon.watchdog_ms is used)", 100, "ms", min=1, max=65535),
                         "drive_heartbeat_ms": Key("int", "0x1017: the drive's heartbeat period; 3 missed are a fault", 50, "ms",
                                                   min=1, max=65535),
                         "abort_connection_option": Key("int", "0x6007: what the drive does when we are gone: 0 nothing, 1 fault, "

@@ -133,13 +133,14 @@ def cover_threads(rt: dict, state: "RealtimeState") -> list[int]:
     if not state.fifo:
         return []
     me = threading.get_native_id()
-    prio = max(1, rt["priority"] - HELPER_PRIORITY_BELOW)
+    helper = max(1, rt["priority"] - HELPER_PRIORITY_BELOW)
     cpus = {int(c) for c in rt["cpus"]} if rt["cpus"] else None
     covered = []
     for name in os.listdir("/proc/self/task"):
         tid = int(name)
         if tid == me:
             continue
+        prio = helper
         try:
             if cpus:
                 os.sched_setaffinity(tid, cpus)

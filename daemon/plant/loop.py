@@ -45,6 +45,7 @@ import logging
 import math
 import os
 import signal
+import threading
 
 import numpy as np
 
@@ -67,6 +68,13 @@ log = logging.getLogger("khe_stage.daemon")
 SEQ_BASE = protocol.SEQ_BASE
 WARMUP_EXCHANGES = SEQ_BASE - 1
 cycle_of_seq = protocol.cycle_of_seq
+# Signals that end a run: each stops the schedule after the current cycle, writes 0 A and leaves
+# the summary.  SIGHUP too (a dropped SSH session), SIGQUIT and SIGABRT (kill -ABRT; an abort()
+# inside C code kills the process, and the output stage's watchdog zeroes).  SIGPIPE is not a way
+# out: Python ignores it, so a pipe or socket closing under the loop is an I/O error the loop
+# handles (a lost controller is a fault, not an exit).  SIGKILL and SIGSTOP cannot be caught:
+# they are the output stage's (drivers/output_stage.py).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT, signal.SIGABRT)
 # The pre-evaluation for cycle k+1 must be complete by this fraction of cycle k's period.
 PRE_DEADLINE_FRACTION = 0.95
 
@@ -162,8 +170,9 @@ class _Output:
         return now, error
 
     def write(self, amperes: float, phase: Phase) -> None:
-        """Write a valid current; after a fault in this cycle only 0 A is ever written."""
-        _, error = self._write(0.0 if self.rec.faults else amperes)
+        """Write a valid current; after a fault in this cycle, or once the run is stopping, only
+        0 A is ever written."""
+        _, error = self._write(0.0 if self.rec.faults or self.loop._stop else amperes)
         if error is not None:
             self.fail(Fault(FaultKind.DRIVER, phase, detail=f"write failed: {error}", known_at=self.loop.now()))
 
@@ -220,7 +229,7 @@ class PlantLoop:
         self.latched = False
         self.stats = RunStats(self.Ts, on_episode_start=self._episode_started, on_episode_end=self._episode_ended)
         self._bounds_run = 0  # consecutive cycles in which the held state failed its bounds
-        self._reinit_pending = False
+        self._rearm_requests = self._rearm_taken = 0  # SIGUSR1s counted, and the count taken (`_take_rearm`)
         self._backoff = self.backoff0
         self._next_connect = 0.0
         self._stop = False
@@ -235,17 +244,52 @@ class PlantLoop:
 
     # ---- control from outside -----------------------------------------------------------------
     def stop(self, signum=None, _frame=None):
-        """Stop after the current cycle (SIGTERM, SIGINT, or a call); the summary says by what."""
+        """Stop after the current cycle (a signal of `STOP_SIGNALS`, or a call); the summary says
+        by what.  The current the cycle may still write is 0 A (`_Output.write`)."""
         self._stop = True
-        self.stopped_by = signal.Signals(signum).name if signum else "a stop request"
+        if self.stopped_by is None:
+            self.stopped_by = signal.Signals(signum).name if signum else "a stop request"
+
+    def _thread_failed(self, args) -> None:
+        """An exception in any other thread of this process: 0 A now, and the run ends (its
+        summary says which thread).  The loop thread's own exceptions end `run` directly."""
+        log.error("thread %s failed: %s: %s; output set to 0 A, the run stops", getattr(args.thread, "name", "?"),
+                  args.exc_type.__name__, args.exc_value)
+        self.stopped_by = f"an exception in thread {getattr(args.thread, 'name', '?')}"
+        self._stop = True
+        try:
+            self.driver.write_current_a(0.0)
+        except Exception as exc:  # noqa: BLE001 - the loop's own exit writes 0 A again
+            log.error("driver: could not write 0 A: %s", exc)
 
     def rearm(self, *_):
-        """Operator re-arm (SIGUSR1): clears every held fault and restarts x̌ from the measurement."""
+        """Operator re-arm (SIGUSR1): clears every held fault and restarts x̌ from the measurement.
+
+        Here only a request is counted (a signal handler runs between any two steps of a cycle);
+        the next cycle takes it at its start (`_take_rearm`): the latch is cleared, the drive asked
+        to reset its faults, and x̌ re-initialised from that cycle's measurement
+        (`ControllerDesign.initial_state`).  **Bumpless, one cycle at 0 A:** that cycle's
+        pre-evaluation was made from the held x̌, so the cycle writes 0 A (a LATCHED fault saying
+        so) while the pre-evaluation of the re-initialised state is prepared; the first current
+        after a re-arm is the next cycle's, from the re-initialised state (for a stage at rest,
+        (K_p + K_i T_s) e: no derivative kick), never one from the held state."""
+        self._rearm_requests += 1
+
+    def _take_rearm(self) -> bool:
+        """At a cycle's start: whether a re-arm was requested since the last one taken; if so,
+        clear the latch and the held faults, and ask the drive to reset (only now, under latch)."""
+        n = self._rearm_requests
+        if n == self._rearm_taken:
+            return False
+        self._rearm_taken = n
         log.warning("re-armed by operator%s", " (was latched)" if self.latched else "")
         self.latched = False
         self._bounds_run = 0
-        self._reinit_pending = True
-        self.driver.reset_faults()  # a drive's fault reset, only now under latch
+        try:
+            self.driver.reset_faults()  # a drive's fault reset
+        except Exception as exc:  # noqa: BLE001 - the cycle then reads the drive's faults as usual
+            log.error("driver: fault reset failed: %s", exc)
+        return True
 
     # ---- connection ---------------------------------------------------------------------------
     def _ensure_connected(self, now: float, budget_s: float, first_cycle: int = 0) -> bool:
@@ -352,9 +396,9 @@ class PlantLoop:
         rec = CycleRecord(k, t_sched, k * self.Ts, start_jitter_ms=1e3 * (t0 - t_sched))
         out = _Output(self, rec)
         pre, self.pre = self.pre, None
-        xi = self._sense(rec, out, pre)
+        xi = self._sense(rec, out, pre, rearmed=self._take_rearm())
         main = None
-        if not rec.faults:
+        if self._wants_y(rec, pre):
             main = self._exchange_y(rec, out, pre, xi, t_sched)
         if rec.first_write_at is None:  # nothing wrote: cannot happen, but never leave the DA as it was
             out.fail(Fault(FaultKind.REFUSED, Phase.U_ROW, detail="the cycle produced no current", known_at=self.now()))
@@ -373,8 +417,9 @@ class PlantLoop:
         rec.cycle_ms = 1e3 * (self.now() - t0)
         return rec
 
-    def _sense(self, rec: CycleRecord, out: _Output, pre: Exchange | None):
-        """Read y, build ξ, and take over the pre-evaluation; any fault zeroes now."""
+    def _sense(self, rec: CycleRecord, out: _Output, pre: Exchange | None, rearmed: bool = False):
+        """Read y, build ξ, and take over the pre-evaluation; any fault zeroes now.  In the cycle
+        that takes a re-arm, x̌ is re-initialised from this y and the cycle held at 0 A (`rearm`)."""
         r = rec.r_m = self.reference(rec.t_s)
         try:
             y = self.driver.read_position_m()
@@ -387,6 +432,10 @@ class PlantLoop:
         if reported and not self.latch_policy:
             self.driver.reset_faults()  # resume: the device is asked to recover by itself (rate-limited there)
         rec.y_m = y
+        if rearmed and not math.isnan(y):
+            self.x_check = self.design.initial_state(r, y)
+            rec.reinitialised = True
+            log.warning("controller state re-initialised from the measurement (y = %.6g m)", y)
         xi = np.concatenate([self.x_check, [r, y]])
         rec.u_plain_a = float(self.Phi[self.u_row] @ xi) if not math.isnan(y) else math.nan
         if not rec.faults:
@@ -397,6 +446,10 @@ class PlantLoop:
                     break
         if self.latched:
             out.fail(Fault(FaultKind.LATCHED, Phase.SENSE, detail="held at 0 A until re-armed (SIGUSR1)", known_at=self.now()))
+        elif rearmed:
+            out.fail(Fault(FaultKind.LATCHED, Phase.SENSE, known_at=self.now(),
+                           detail="re-armed: 0 A for this cycle, whose pre-evaluation is the held state's; the next one "
+                                  "runs from the state re-initialised from this measurement"))
         if pre is None or pre.k != rec.k:
             out.fail(Fault(FaultKind.LOST, Phase.PRE, detail="no pre-evaluation for this cycle", known_at=self.now()))
         elif pre.fault is not None:
@@ -405,8 +458,23 @@ class PlantLoop:
             out.fail(Fault(FaultKind.LOST, Phase.SENSE, detail="not connected", known_at=self.now()))
         return xi
 
+    def _wants_y(self, rec: CycleRecord, pre: Exchange | None) -> bool:
+        """Whether the cycle requests its y column: without a fault, and also when its only faults
+        are what its pre-evaluation detected (⊥, consistency) or the latch — the output stays at
+        0 A (`_Output`), but the y column is checked, so that every attacked (i, j, θ) of the cycle
+        is named.  Not when y is unknown or out of its bound, the driver failed, there is no
+        connection, or the pre-evaluation did not come back whole (a timeout: a late controller
+        is not given more work)."""
+        if not rec.faults:
+            return True
+        if pre is None or pre.k != rec.k or not self.link.connected:
+            return False
+        return all(f.kind is FaultKind.LATCHED or (f.phase is Phase.PRE and f.kind in (FaultKind.BOTTOM, FaultKind.CONSISTENCY))
+                   for f in rec.faults)
+
     def _exchange_y(self, rec: CycleRecord, out: _Output, pre: Exchange, xi, t_sched: float) -> Exchange:
-        """The y column: every part checked as it arrives; the u row actuates."""
+        """The y column: every part checked as it arrives; the u row actuates (unless the cycle
+        has already faulted: then it is only checked)."""
         actuated = []
 
         def phase_of(ex):
@@ -430,7 +498,8 @@ class PlantLoop:
         return main
 
     def _actuate(self, rec: CycleRecord, out: _Output, pre: Exchange, main: Exchange) -> None:
-        u = self._row_value(pre, main, self.u_row)
+        # a faulted pre-evaluation's sums are partial or ⊥: no ǔ from them (the cycle is at 0 A)
+        u = self._row_value(pre, main, self.u_row) if pre.fault is None else None
         rec.u_check_a = math.nan if u is None else u
         if rec.faults:
             return  # already at 0 A
@@ -455,7 +524,8 @@ class PlantLoop:
         self.x_check = new_x
 
     def _after_fault(self, rec: CycleRecord, xi) -> None:
-        """Latch, or count the held state's own failures and re-initialise it (docstring)."""
+        """Latch, or count the held state's own failures and re-initialise it (docstring).  A
+        re-arm re-initialises in `_sense`, before this cycle's ξ is built."""
         f = rec.fault
         if f is None:
             self._bounds_run = 0
@@ -463,13 +533,13 @@ class PlantLoop:
             self._bounds_run += 1  # the held x̌ itself is out of range (not y, not r)
         elif f.kind in (FaultKind.BOTTOM, FaultKind.CONSISTENCY):
             self._bounds_run = 0  # an attack: never re-initialise in answer to it
-        self._latch_on(f)
-        if self._reinit_pending or (not self.latch_policy and self.reinit_after and self._bounds_run >= self.reinit_after):
+        # the first fault that is not the latch's own hold (in a re-arm's cycle, a ⊥ latches again)
+        self._latch_on(next((g for g in rec.faults if g.kind is not FaultKind.LATCHED), None))
+        if not self.latch_policy and self.reinit_after and self._bounds_run >= self.reinit_after:
             if not math.isnan(rec.y_m):
                 self.x_check = self.design.initial_state(rec.r_m, rec.y_m)
                 rec.reinitialised = True
                 self._bounds_run = 0
-                self._reinit_pending = False
                 log.warning("controller state re-initialised from the measurement (y = %.6g m)", rec.y_m)
 
     def _latch_on(self, f: Fault | None) -> None:
@@ -553,6 +623,7 @@ class PlantLoop:
         rt = self.cfg["daemon"]["realtime"]
         rt_state = realtime.apply(rt, "daemon")
         handlers = {}
+        previous_hook = threading.excepthook
         try:
             if isinstance(self.clock, realtime.MonotonicClock):
                 self.clock.spin_s = rt["spin_before_deadline_s"] if rt_state.spin else 0.0
@@ -560,11 +631,15 @@ class PlantLoop:
                 self.link.spin = rt_state.spin
             realtime.bound_gil_handover()
             try:
-                for sig, handler in ((signal.SIGTERM, self.stop), (signal.SIGINT, self.stop), (signal.SIGUSR1, self.rearm)):
-                    handlers[sig] = signal.signal(sig, handler)
+                for sig in STOP_SIGNALS:
+                    handlers[sig] = signal.signal(sig, self.stop)
+                handlers[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, self.rearm)
             except ValueError:
                 pass  # not the main thread (a test driving the loop from a worker): no signals
+            previous_hook, threading.excepthook = threading.excepthook, self._thread_failed
+            realtime.cover_threads(rt, rt_state)  # the log's, the metrics', the driver's threads: before the warm-up
             self._activate(connect_timeout_s)
+            realtime.cover_threads(rt, rt_state)  # and any the activation started
             realtime.freeze_gc(rt["gc_freeze"])  # its full collection must not eat into cycle 0
             real_time = isinstance(self.clock, realtime.MonotonicClock)
             steal0, t0 = realtime.host_steal_s() if real_time else None, self.now()
@@ -584,6 +659,7 @@ class PlantLoop:
                 self.link.close()
                 self.stats.finish()
                 rt_state.release()
+                threading.excepthook = previous_hook
                 for sig, handler in handlers.items():
                     signal.signal(sig, handler)
         return self.summary(rt_state)

@@ -11,6 +11,7 @@ from khe_stage.daemon.khe import keyfiles
 from khe_stage.daemon.ops.cyclelog import CycleLog
 from khe_stage.daemon.errors import UserError
 from khe_stage.daemon.plant.loop import PlantLoop
+from khe_stage.daemon.control import analysis
 from khe_stage.daemon.control.reference import Reference
 
 log = logging.getLogger("khe_stage.daemon")
@@ -27,6 +28,15 @@ def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, drive
     skd = keyfiles.load_decryption_key(keys["decryption"], pk)
     design = config.controller_design(cfg)
     bounds = config.xi_bounds(cfg)
+    # An honest ǔ beyond crypto.u_bound_amperes would be a decoding fault in every cycle it occurs,
+    # and a held or re-initialised state gives it again: refused here, in one line (analysis.py
+    # says which worst |ǔ| is predicted, and why not Σ|Φ_u,j|·b_j over the ξ bounds).
+    prediction = analysis.predict_u_for_config(cfg, design)
+    problem = analysis.u_bound_problem(cfg, design, prediction)
+    if problem is not None:
+        raise UserError(problem)
+    log.info("predicted worst honest |ǔ| %.3g A (%s) < crypto.u_bound_amperes %g A", prediction.worst_a, prediction.where,
+             cfg["crypto"]["u_bound_amperes"])
     used = encrypted_product.check_overflow(pk.q, design.Phi.tolist(), cfg["crypto"]["gamma_phi"], cfg["crypto"]["gamma_xi"], bounds)
     log.info("overflow check passed: the largest product uses %.3g of q", used)
     from khe_stage.daemon.khe import kernel
@@ -50,7 +60,8 @@ def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, drive
     if driver is None:
         from khe_stage import drivers
 
-        driver = drivers.create(cfg["driver"], period_s=cfg["controller"]["Ts"],
+        driver = drivers.create(cfg["driver"], period_s=cfg["controller"]["Ts"], watchdog_s=cfg["daemon"]["watchdog_ms"] / 1e3,
+                                realtime=cfg["daemon"]["realtime"],
                                 **({"clock": clock} if clock is not None and cfg["driver"]["name"] == "sim" else {}))
     cyclelog = CycleLog(log_path, cfg["daemon"]["log_rotate_bytes"], cfg["daemon"]["log_keep_files"]) if log_path else None
     loop = PlantLoop(cfg, driver, pk, skd, design, Reference.from_config(cfg["reference"]), bounds,
