@@ -392,9 +392,16 @@ class CanDriver(Driver):
             log.warning("can: the master heartbeat thread stays under its scheduler (SCHED_FIFO %s refused: %s)", priority, exc)
 
     def _follow_caller_priority(self) -> None:
-        """The heartbeat's priority from the calling thread's (the loop's); the heartbeat thread
-        applies it itself at its next wake-up."""
+        """The heartbeat's priority from the calling thread's (the loop's), set on the heartbeat
+        thread at once by its thread id: left to its next wake-up, a heartbeat thread that another
+        setting put below a busy loop (a warm-up) would never wake to raise itself."""
         self._hb_priority = fifo_priority_for_heartbeat()
+        tid = self._hb_thread.native_id if self._hb_thread is not None else None
+        if self._hb_priority is not None and tid is not None:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self._hb_priority))
+            except OSError:
+                pass  # it applies it itself when it next wakes (and says so if refused)
 
     # ---- set-up with canopen ------------------------------------------------------------------
     def _object_dictionary(self):

@@ -40,7 +40,7 @@ def edited(tmp_path, keyset, **changes):
     ("crypto", {"xi_bounds": [float("inf")] * 7}, ["crypto.xi_bounds", "finite"]),
     ("crypto", {"gamma_phi": 0}, ["crypto.gamma_phi", "must be > 0"]),
     ("driver", {"name": "nosuch"}, ["unknown driver 'nosuch'", "sim"]),
-    ("driver", {"name": "pex"}, ["pex: cannot load the board libraries"]),
+    ("driver", {"name": "pex"}, ["pex: cannot load the", "library"]),
     ("driver", {"name": "can", "can": {"interface": "socketcan", "channel": "nocan0", "eds": EDS}}, ["cannot open socketcan channel nocan0"]),
     ("driver", {"name": "can", "can": {"interface": "virtual", "channel": "noeds"}}, ["driver.can.eds is required"]),
 ], ids=["xi-bounds-inf", "gamma-zero", "unknown-driver", "no-pex-libraries", "no-can-interface", "no-eds"])
@@ -58,7 +58,7 @@ def test_cpu_numbers_are_integers(tmp_path, keyset):
 
 
 def test_zero_output_without_the_board_libraries(tmp_path, keyset):
-    refused(khe_stage("zero-output", "--config", edited(tmp_path, keyset, driver={"name": "pex"})), "pex: cannot load the board libraries")
+    refused(khe_stage("zero-output", "--config", edited(tmp_path, keyset, driver={"name": "pex"})), "pex: cannot load the DA library")
 
 
 def test_metrics_port_in_use(tmp_path, keyset):

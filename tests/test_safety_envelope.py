@@ -395,3 +395,26 @@ def test_mitm_records_only_what_a_replay_needs_and_keeps_a_bounded_history():
             assert proxy._reply(frame[:12], frame[12:], {}, 0.0)[1] == []  # dropped
     assert set(proxy.recorded) == {(3, 0), (3, 1)}  # only the replay's source cycle
     assert len(proxy.applied) == mitm.APPLIED_KEPT and proxy.applied_counts == {"drop": 2 * n}
+
+
+def test_sighup_of_the_daemon_service_ends_at_zero_with_its_summary(tmp_path, stub, keyset):
+    """`khe-stage daemon` (a dropped SSH session sends SIGHUP): 0 A on the board, summary written."""
+    from helpers import start_controller
+
+    cfg = write_config(tmp_path, keyset=keyset,
+                       driver={"name": "pex", "pex": {"da_library": stub.path, "counter_library": stub.path}},
+                       controller={"kind": "pid", "Ts": 0.01, "gains": {"Kp": 12.0, "Ki": 0.25, "Kd": 0.03}},
+                       reference={"profile": "steps", "steps": [[0.0, 0.05]], "duration_s": 30.0},
+                       daemon={"log_csv": str(tmp_path / "daemon.csv")})
+    ctl = start_controller(tmp_path, cfg)
+    try:
+        d = subprocess.Popen([*CLI, "daemon", "--config", str(cfg), "--summary", str(tmp_path / "summary.json")],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert wait_for(lambda: any(abs(code - 32768) > 1000 for _, code in stub_codes(stub.da_log)), 60)
+        os.kill(d.pid, signal.SIGHUP)
+        d.communicate(timeout=30)
+    finally:
+        ctl.stop()
+    assert stub_codes(stub.da_log)[-1][1] == 32768
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["interrupted"] == "SIGHUP" and d.returncode == 3  # not systemd's SIGTERM: judged as interrupted

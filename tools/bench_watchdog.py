@@ -1,7 +1,8 @@
 """`khe-stage bench-watchdog`: how long a current stands when the loop's process is stopped.
 
 A real `khe-stage run` (the loop, its controller process and the output stage) is SIGSTOPped
-``--trials`` times for ``--stop-s`` seconds each while a current of at least 0.5 A stands; the
+``--trials`` times for ``--stop-s`` seconds each while a current of at least 0.5 A stands (with
+``--kill``: a fresh run per trial, SIGKILLed); the
 output stage's DA log (``t_s,amperes,source``, CLOCK_MONOTONIC) then says, for each stop, the
 last current the loop wrote and when the watchdog wrote 0 A.  Printed: p50 and max of that time,
 against ``daemon.watchdog_ms``.  A benchmark, not a test: the figures depend on the machine.
@@ -40,6 +41,7 @@ def add_arguments(p) -> None:
     p.add_argument("--backend", choices=("sim", "pex"), default="sim")
     p.add_argument("--trials", type=int, default=20)
     p.add_argument("--stop-s", type=float, default=0.5, help="how long each SIGSTOP lasts (s)")
+    p.add_argument("--kill", action="store_true", help="SIGKILL instead: a fresh run per trial, killed once a current stands")
     p.add_argument("--json", action="store_true", help="print the figures as JSON too")
 
 
@@ -89,15 +91,50 @@ def measure(rows: list, stops: list) -> list[dict]:
     return out
 
 
+def _start(cfg_path: Path, folder: Path, out: str, env) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "khe_stage.tools.cli", "run", "--config", str(cfg_path), "--out", str(folder / out)],
+                            stdout=subprocess.DEVNULL, stderr=open(folder / "run.err", "a"), env=env)
+
+
+def kills(args) -> int:
+    """SIGKILL of `run` with a current standing: the output stage sees its socket close."""
+    folder = Path(tempfile.mkdtemp(prefix="khe-bench-watchdog-"))
+    cfg_path = _config(args.config, args.backend, folder, 30.0)
+    env = dict(os.environ, PEX_STUB_DIR=str(folder))
+    after_write, after_kill = [], []
+    for n in range(args.trials):
+        run = _start(cfg_path, folder, f"out-{n}", env)
+        time.sleep(3.5 + random.Random(n).uniform(0.0, 0.5))
+        t_kill = time.monotonic()
+        os.kill(run.pid, signal.SIGKILL)
+        run.wait()
+        time.sleep(0.5)  # the output stage zeroes, flushes its log and exits
+        rows = _rows(folder / "da.csv")
+        (folder / "da.csv").unlink()
+        r = measure(rows, [(t_kill, t_kill + 0.5)])
+        if r and abs(r[0]["held_a"]) >= STANDING_A and r[0]["zero_s"] is not None:
+            after_write.append(r[0]["held_ms"])
+            after_kill.append(1e3 * (r[0]["zero_s"] - t_kill))
+    shutil.rmtree(folder, ignore_errors=True)
+    if not after_write:
+        print("bench-watchdog --kill: no measurable trial")
+        return 1
+    print(f"bench-watchdog --kill ({args.backend}): {len(after_write)} of {args.trials} SIGKILLs with ≥ {STANDING_A} A standing; "
+          f"0 A after the loop's last write p50 {statistics.median(after_write):.1f} ms, max {max(after_write):.1f} ms; "
+          f"after the SIGKILL p50 {statistics.median(after_kill):.2f} ms, max {max(after_kill):.2f} ms")
+    return 0
+
+
 def main(args) -> int:
+    if args.kill:
+        return kills(args)
     folder = Path(tempfile.mkdtemp(prefix="khe-bench-watchdog-"))
     duration = 5.0 + args.trials * (args.stop_s + 1.0) * 2
     cfg_path = _config(args.config, args.backend, folder, duration)
     cfg = yaml.safe_load(cfg_path.read_text())
     watchdog_ms = (cfg.get("daemon") or {}).get("watchdog_ms", 30.0)
     env = dict(os.environ, PEX_STUB_DIR=str(folder))
-    run = subprocess.Popen([sys.executable, "-m", "khe_stage.tools.cli", "run", "--config", str(cfg_path), "--out", str(folder / "out")],
-                           stdout=subprocess.DEVNULL, stderr=open(folder / "run.err", "w"), env=env)
+    run = _start(cfg_path, folder, "out", env)
     stops, results = [], []
     try:
         time.sleep(4.0)  # keys, controller, warm-up, and the current settled at its standing value

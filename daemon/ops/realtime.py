@@ -202,11 +202,15 @@ def sleep_until(deadline: float, spin_s: float = 0.0, clock=time.monotonic) -> N
         pass
 
 
-def freeze_gc(enabled: bool) -> None:
+def freeze_gc(enabled: bool, collect: bool = True) -> None:
     """Move everything allocated so far out of the collector's reach and stop automatic runs,
-    so that no collection pause lands inside a cycle (the loop collects between runs instead)."""
+    so that no collection pause lands inside a cycle (the loop collects between runs instead).
+    ``collect=False`` skips the full collection first: it holds the GIL for tens of
+    milliseconds, so the loop makes it before its driver starts any thread (`PlantLoop.run`'s
+    caller), and a CAN heartbeat thread is never held up by it."""
     if enabled:
-        gc.collect()
+        if collect:
+            gc.collect()
         gc.freeze()
         gc.disable()
 

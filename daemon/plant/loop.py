@@ -29,12 +29,22 @@ a valid current, belongs to cycle k+1 and zeroes at its sample.  A faulted cycle
 and recorded as saturated, with anti-windup (`ControllerDesign.anti_windup`).  A ǔ beyond
 ``crypto.u_bound_amperes`` (wider than the limit) is a decoding sanity fault, like ⊥.
 
+**Every attacked component is named.**  A cycle whose pre-evaluation brought ⊥ or a failed
+consistency check (or that is latched) still asks for and checks the y column — at 0 A — so that
+every falsified (i, j, θ) of the cycle is named, not only the pre-evaluation's.
+
 **Recovery.**  Under ``on_fault: resume`` the loop tracks again on the next valid reply.  If the
 held state itself keeps failing its bounds (``daemon.reinit_after_cycles`` consecutive cycles),
 x̌ is re-initialised from the measurement (`ControllerDesign.initial_state`) — never in answer to
 ⊥ or a consistency failure: an attacked window stays at 0 A to its end.  Under ``latch`` the
 first fault latches 0 A until SIGUSR1 (`rearm`), which clears every held fault and restarts x̌
-from the measurement.
+from the measurement: the cycle that takes the re-arm stays at 0 A (its pre-evaluation is the
+held state's), and the first current comes from the re-initialised state (bumpless).
+
+**When the loop itself stops** (SIGSTOP, a deadlock, SIGKILL) the output stage's watchdog
+(drivers/output_stage.py), or a CAN drive's heartbeat consumer, zeroes the output within
+``daemon.watchdog_ms``; every catchable way out (`STOP_SIGNALS`, an exception in any thread)
+ends the schedule at 0 A with the summary written.
 
 An overrun (a cycle that ends after t_{k+1}) writes 0 A at once, counts every skipped period,
 and the schedule goes on at the next future deadline rather than bursting.
@@ -637,11 +647,18 @@ class PlantLoop:
             except ValueError:
                 pass  # not the main thread (a test driving the loop from a worker): no signals
             previous_hook, threading.excepthook = threading.excepthook, self._thread_failed
-            realtime.cover_threads(rt, rt_state)  # the log's, the metrics', the driver's threads: before the warm-up
-            self._activate(connect_timeout_s)
-            realtime.cover_threads(rt, rt_state)  # and any the activation started
-            realtime.freeze_gc(rt["gc_freeze"])  # its full collection must not eat into cycle 0
+            # The log's, the metrics', the driver's threads at a realtime priority below the loop's,
+            # before the warm-up and again for any the activation started; not in virtual time,
+            # where the loop never blocks and a helper below it would never run.
             real_time = isinstance(self.clock, realtime.MonotonicClock)
+            if real_time:
+                realtime.cover_threads(rt, rt_state)
+            self._activate(connect_timeout_s)
+            if real_time:
+                realtime.cover_threads(rt, rt_state)
+            # no full collection here: it would hold the GIL from a CAN heartbeat thread for tens of
+            # milliseconds; make_plant_loop collected before the driver started any thread
+            realtime.freeze_gc(rt["gc_freeze"], collect=False)
             steal0, t0 = realtime.host_steal_s() if real_time else None, self.now()
             try:
                 self._schedule(int(round(duration_s / self.Ts)))

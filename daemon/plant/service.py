@@ -64,6 +64,10 @@ def make_plant_loop(cfg: dict, log_path=None, metrics=None, notifier=None, drive
                                 realtime=cfg["daemon"]["realtime"],
                                 **({"clock": clock} if clock is not None and cfg["driver"]["name"] == "sim" else {}))
     cyclelog = CycleLog(log_path, cfg["daemon"]["log_rotate_bytes"], cfg["daemon"]["log_keep_files"]) if log_path else None
+    if cfg["daemon"]["realtime"]["gc_freeze"]:
+        import gc
+
+        gc.collect()  # the full collection before the driver opens (realtime.freeze_gc)
     loop = PlantLoop(cfg, driver, pk, skd, design, Reference.from_config(cfg["reference"]), bounds,
                      cyclelog=cyclelog, metrics=metrics, notifier=notifier, consistency=consistency, link=link, clock=clock,
                      hello=protocol.Hello.of(pk, enc_phi),
