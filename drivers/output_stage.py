@@ -139,7 +139,7 @@ def serve(device, sock: socket.socket, watchdog_s: float, da_log: _DaLog, clock=
                 da_log.add(now, 0.0, "watchdog")
                 trips += 1
                 if trips <= 3 or trips % 100 == 0:  # a stalling daemon: a few lines and a count
-                    _say(f"watchdog: no write for {1e3 * (now - last_feed):.1f} ms while {out_a:+.3f} A stood; "
+                    _say(f"watchdog: no write for {1e3 * (now - last_feed):.1f} ms while {out_a:+.4f} A stood; "
                          f"0 A written (trip {trips})")
                 out_a = 0.0
             continue
@@ -153,7 +153,7 @@ def serve(device, sock: socket.socket, watchdog_s: float, da_log: _DaLog, clock=
             if msg:
                 sock.send(b"q")
             elif out_a != 0.0:
-                _say(f"the daemon's end closed while {out_a:+.3f} A stood: 0 A written")
+                _say(f"the daemon's end closed while {out_a:+.4f} A stood: 0 A written")
             return "loop" if msg else "watchdog"
         kind = msg[:1]
         if kind == b"W" and len(msg) == _W.size:

@@ -97,3 +97,33 @@ def assert_run_completed(r, out: Path) -> dict:
     else:
         assert r.returncode == verdict.EXIT_INVALID and reasons == ["missed_periods"], (r.returncode, reasons, r.stderr)
     return summary
+
+
+def y_seq(k):
+    """The request sequence number of cycle k's y column (protocol: sequence numbers)."""
+    from khe_stage.daemon.plant.loop import SEQ_BASE
+
+    return SEQ_BASE + 2 * k + 1
+
+
+def pre_seq(k):
+    """... and of its pre-evaluation."""
+    from khe_stage.daemon.plant.loop import SEQ_BASE
+
+    return SEQ_BASE + 2 * k
+
+
+class Records:
+    """A log sink that keeps the typed records (the loop's `cyclelog` is any object with append)."""
+
+    def __init__(self):
+        self.recs: list = []
+
+    def append(self, rec):
+        self.recs.append(rec)
+
+    def close(self):
+        pass
+
+    def by_k(self):
+        return {r.k: r for r in self.recs}

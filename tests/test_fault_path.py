@@ -10,7 +10,7 @@ import threading
 import numpy as np
 import pytest
 
-from helpers import run_virtual, virtual_loop, write_config
+from helpers import Records, pre_seq, run_virtual, virtual_loop, write_config, y_seq
 from khe_stage.daemon.net import protocol
 from khe_stage.daemon.net.client import ControllerRefused, ControllerUnavailable
 from khe_stage.daemon.plant.loop import SEQ_BASE
@@ -19,30 +19,6 @@ from khe_stage.drivers import DriverFault
 from khe_stage.drivers.sim import SimDriver
 
 STEP = {"profile": "steps", "steps": [[0.0, 0.0], [0.2, 0.02]]}  # a 2 cm move at 0.2 s
-
-
-def y_seq(k):
-    return SEQ_BASE + 2 * k + 1
-
-
-def pre_seq(k):
-    return SEQ_BASE + 2 * k
-
-
-class Records:
-    """A log sink that keeps the typed records (the loop's `cyclelog` is any object with append)."""
-
-    def __init__(self):
-        self.recs: list[CycleRecord] = []
-
-    def append(self, rec):
-        self.recs.append(rec)
-
-    def close(self):
-        pass
-
-    def by_k(self):
-        return {r.k: r for r in self.recs}
 
 
 class RecordingDriver(SimDriver):

@@ -9,39 +9,14 @@ component of a cycle, and re-arms bumplessly.
 
 All but the shipped-config checks run the real `PlantLoop` in virtual time (`helpers.virtual_loop`).
 """
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from helpers import CONFIG, run_virtual, virtual_loop
+from helpers import CONFIG, Records, pre_seq, run_virtual, virtual_loop, y_seq
 from khe_stage.daemon.errors import UserError
 from khe_stage.daemon.ops import config
-from khe_stage.daemon.plant.loop import SEQ_BASE
-from khe_stage.daemon.plant.record import CycleRecord
 from khe_stage.drivers.sim import SimDriver
-
-
-def y_seq(k):
-    return SEQ_BASE + 2 * k + 1
-
-
-def pre_seq(k):
-    return SEQ_BASE + 2 * k
-
-
-class Records:
-    def __init__(self):
-        self.recs: list[CycleRecord] = []
-
-    def append(self, rec):
-        self.recs.append(rec)
-
-    def close(self):
-        pass
-
-    def by_k(self):
-        return {r.k: r for r in self.recs}
 
 
 class RecordingDriver(SimDriver):

@@ -217,7 +217,6 @@ class PlantLoop:
         self.u_limit = float(getattr(driver, "max_current_a", math.inf))
         self.crypto = PlantCrypto(pk, skd, cfg["crypto"]["gamma_phi"], cfg["crypto"]["gamma_xi"], self.n)
         self.width = pk.width
-        rt = d["realtime"]
         self.clock = clock or realtime.MonotonicClock()  # how it waits is decided in run()
         self.now = self.clock.now
         if link is None and hello is None:
