@@ -64,14 +64,13 @@ def main(args) -> int:
             with loop.driver:
                 summary = loop.run(duration)
         except StopRequested as exc:
-            log.warning("%s before the loop ran", exc)
+            log.warning("%s outside the loop", exc)
+            summary = loop.summary(failed=True, error=str(exc))
         finally:
             stop_signals.closing = True
             if cyclelog is not None:
                 cyclelog.close()
             notifier.stopping()
-            if summary is None:
-                summary = loop.summary(failed=True, error="stopped before the loop ran")
     summary["log_rows_dropped"] = cyclelog.dropped if cyclelog is not None else 0
     # systemd's SIGTERM is the service's normal end: judged by the other reasons, and exit 0
     stopped_by_service = summary.get("interrupted") == "SIGTERM"

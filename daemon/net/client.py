@@ -17,7 +17,12 @@ from khe_stage.daemon.net.tls import client_context, pending
 
 
 class ControllerUnavailable(ConnectionError):
-    """Not connected, or the connection was lost."""
+    """Not connected, or the connection was lost; ``refused``: the handshake was refused (a
+    mismatched key set, Enc(Φ̄) or encoding), which waiting will not mend."""
+
+    def __init__(self, message: str, refused: bool = False):
+        super().__init__(message)
+        self.refused = refused
 
 
 class ReplyTimeout(TimeoutError):
@@ -76,7 +81,7 @@ class ControllerClient:
             self.close()
             if s is not None:
                 s.close()
-            raise ControllerUnavailable(f"cannot connect to {self.address}: {exc}") from None
+            raise ControllerUnavailable(f"cannot connect to {self.address}: {exc}", refused=isinstance(exc, ControllerRefused)) from None
 
     def _send(self, data: bytes) -> None:
         if self.sock is None:

@@ -318,7 +318,7 @@ class PlantLoop:
         except ControllerUnavailable as exc:
             # a refusal (a mismatched handshake) is said once, while it lasts; a controller that
             # is simply not there yet only at debug level
-            if "refused" in str(exc) and str(exc) != self._last_connect_error:
+            if exc.refused and str(exc) != self._last_connect_error:
                 log.error("%s", exc)
             else:
                 log.debug("%s", exc)
@@ -666,18 +666,19 @@ class PlantLoop:
                 if steal0 is not None and steal1 is not None:
                     self._host_steal = (steal1 - steal0, max(1e-9, self.now() - t0) * (os.cpu_count() or 1))
         finally:
-            try:
-                self.driver.write_current_a(0.0)
-            finally:
-                self.driver.disable()
-                realtime.unfreeze_gc(rt["gc_freeze"])
-                self._link_up_at_end = bool(self.link.connected)
-                self.link.close()
-                self.stats.finish()
-                rt_state.release()
-                threading.excepthook = previous_hook
-                for sig, handler in handlers.items():
-                    signal.signal(sig, handler)
+            for step in (lambda: self.driver.write_current_a(0.0), self.driver.disable):
+                try:  # each step, whatever the one before did: the rest of the shut-down must run
+                    step()
+                except Exception as exc:  # noqa: BLE001 - the output stage / drive zero by themselves
+                    log.error("driver: %s at the end of the run", exc)
+            realtime.unfreeze_gc(rt["gc_freeze"])
+            self._link_up_at_end = bool(self.link.connected)
+            self.link.close()
+            self.stats.finish()
+            rt_state.release()
+            threading.excepthook = previous_hook
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
         return self.summary(rt_state)
 
     def _activate(self, connect_timeout_s: float) -> None:
