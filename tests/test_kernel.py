@@ -513,6 +513,66 @@ def test_five_and_six_limbs_equal_the_oracle_on_the_same_inputs(keysets_past_256
 
 
 @needs_kernel
+def test_prepare_many_is_randomizers_then_prepare_at_every_width(keyset, keysets_past_256_bits):
+    # Eval's offline half in one kernel call equals the pure path's randomizer-then-prepare for the
+    # same ω, on every arithmetic, and its Evals are the oracle's ciphertexts.
+    import secrets
+
+    from khe_stage.daemon.khe.fast import FastKHE
+    from test_kernel_sanitizers import kernels_for
+
+    pk120, skd120, skh120 = keyset
+    sets = [(pk120, skd120, skh120, None, kernels_for(pk120, skh=skh120))] + list(keysets_past_256_bits)
+    for pk, _skd, skh, _plants, ctrls in sets:
+        p, q = pk.p, pk.q
+        pure = FastKHE(pk, skh=skh)
+        cts = [T.enc(pk, pow(pk.g0, 1 + secrets.randbelow(q - 1), p)) for _ in range(3)]
+        ws = [secrets.randbelow(q) for _ in range(5)] + [0, q - 1]
+        lefts = [pure.verify(cts[k % 3]) for k in range(len(ws))]
+        want = [tuple(pure.prepare(v, pure.randomizer_from_omega(w))) for v, w in zip(lefts, ws)]
+        assert [tuple(x) for x in pure.prepare_many(lefts, ws)] == want
+        for arith, ctrl in ctrls.items():
+            got = ctrl.prepare_many(ctrl.verify_many([v.c for v in lefts]), ws)
+            assert [tuple(x) for x in got] == want, (pk.bits, arith)
+            product = ctrl.eval_prepared(got[0], ctrl.verify(cts[1]))
+            assert tuple(product) == tuple(T.eval_(pk, skh, cts[0], cts[1], ws[0])), (pk.bits, arith)
+            fresh = ctrl.prepare_many(lefts[:2])  # its own ω: different randomizers, the same operand
+            assert fresh[0].source is lefts[0].c and fresh[0].x0 != fresh[1].x0
+            assert ctrl.prepare_many([]) == []
+
+
+@needs_kernel
+def test_prepared_refuses_what_is_not_its_input(group):
+    pk, groups = group
+    g = groups[8]
+    ok = (pk.g0, pk.g1, pk.s, pk.s_hat, pk.g0, pk.g1)
+    with pytest.raises(ValueError, match="one left operand for each"):
+        g.prepared([1, 2], [ok])
+    with pytest.raises(ValueError, match="x0, x1"):
+        g.prepared([1], [ok[:5]])
+    for bad in (-1, pk.p << 8, "x", 1.5, None, True):
+        with pytest.raises(ValueError):
+            g.prepared([1], [ok[:2] + (bad,) + ok[3:]])
+        with pytest.raises(ValueError):
+            g.prepared([bad], [ok])
+    with pytest.raises(TypeError):
+        g.prepared(5, [ok])
+    with pytest.raises(TypeError):
+        g.prepared([1], [5])
+
+    class Shrinks:  # an ω whose __index__ empties the lists being read
+        def __index__(self):
+            ws.clear()
+            lefts.clear()
+            return 3
+
+    ws, lefts = [Shrinks(), 4], [ok, ok]
+    out = g.prepared(ws, lefts)
+    assert out == [tuple(b * pow(base, e, pk.p) % pk.p for b, base in zip(ok, (pk.g0, pk.g1, pk.s, pk.s_hat, pk.s_tilde0, pk.s_tilde1)))
+                   for e in (3, 4)]
+
+
+@needs_kernel
 def test_the_arith_argument_is_checked():
     with pytest.raises(ValueError, match="arith"):
         kernel._kernel.Group(2**255 - 19, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="fast")

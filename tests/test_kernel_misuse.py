@@ -123,6 +123,21 @@ def randomizers_list_emptied_while_parsed():
 
 
 @case
+def prepared_lists_emptied_while_parsed():
+    pk, skd, skh, plant, g, exps, kt = _setup()
+    lefts = [[pow(pk.g0, k + j, pk.p) for j in range(6)] for k in range(1, 5)]
+    omegas = [5, 6, 7, 8]
+    want = g.prepared(list(omegas), [list(v) for v in lefts])
+    inner = lefts[2]
+    lefts[2][4] = Meddler(lefts[2][4], lefts, inner, omegas)  # empties both outer lists and the item itself
+    assert g.prepared(omegas, lefts) == want
+    omegas2 = [5, 6, 7, 8]
+    omegas2[3] = Meddler(8, omegas2)
+    assert g.prepared(omegas2, [list(v) for v in want]) == [tuple(b * r % pk.p for b, r in zip(w, rnd))
+                                                           for w, rnd in zip(want, g.randomizers([5, 6, 7, 8]))]
+
+
+@case
 def eval_items_emptied_while_parsed():
     pk, skd, skh, plant, g, exps, kt = _setup()
     items = [[pow(pk.g0, k + j, pk.p) for j in range(12)] for k in range(1, 5)]
@@ -148,7 +163,7 @@ def group_bases_emptied_while_parsed():
 
 
 def _every_method_refuses(g) -> None:
-    calls = [lambda: g.randomizers([1]), lambda: g.pow_fixed(0, 1), lambda: g.enc(1, 1, 1, 1, 1, 1, 1),
+    calls = [lambda: g.randomizers([1]), lambda: g.prepared([1], [[1] * 6]), lambda: g.pow_fixed(0, 1), lambda: g.enc(1, 1, 1, 1, 1, 1, 1),
              lambda: g.verify([(1, 1, 1, 1, bytes(32))], 1, 1, 1, 1), lambda: g.eval(*[1] * 12),
              lambda: g.eval_many([[1] * 12]), lambda: g.dec_dh([(1, 1, 1, 1, bytes(32))], 1, 1, 1, 1, 1),
              lambda: g.powmod_list([1], 1), lambda: g.gamma(0, 0, 0, 0), lambda: g.f(0)]

@@ -113,7 +113,7 @@ def workload_at(pk, skd, skh, trials: int, oracle_trials: int) -> int:
             fver = f_ctrl.verify_many(cts)
             assert all(v is not BOTTOM for v in ver) and [(v.t0, v.t1) for v in ver] == [(v.t0, v.t1) for v in fver], arith
             product = ctrl.eval_(ver[0], ver[1], ctrl.randomizers(1)[0])
-            many = ctrl.eval_prepared_many([(ctrl.prepare(ver[1], ctrl.randomizers(1)[0]), ver[2])])[0]
+            many = ctrl.eval_prepared_many([(ctrl.prepare_many([ver[1]])[0], ver[2])])[0]  # the engines' offline call
             assert plant.dec_many([product, many]) == [ms[0] * ms[1] % p, ms[1] * ms[2] % p], arith
             if oracle:
                 assert T.dec(pk, skd, product) == ms[0] * ms[1] % p, arith

@@ -335,3 +335,22 @@ def test_a_rotation_step_waits_for_a_period_with_room_left(keyset):
     assert rot.retired == [ended] and ended.skd is skd and rot.skipped_steps == 1
     rot.idle(loop, 8, until=5.5)  # room: the ended epoch is erased
     assert rot.retired == [] and ended.skd is None and ended.crypto is None and rot.skipped_steps == 1
+
+
+def test_bench_rotation_tells_switch_windows_and_their_cost_from_the_rest():
+    from khe_stage.tools import bench_rotation as br
+
+    def row(k, cycle_ms, fault=""):
+        return {"k": str(k), "cycle_ms": str(cycle_ms), "pre_ms": str(cycle_ms / 2), "pre_wait_ms": "1.0",
+                "zeroed": "1" if fault else "0", "fault": fault}
+
+    # Cycles 0..99, switches at 30 and 70: K−1 costs 2 ms more, cycle 71 zeroed, cycle 28 missed.
+    rows = {k: row(k, 6.0 if k in (29, 69) else 4.0) for k in range(100) if k != 28}
+    rows[71] = row(71, 9.0, fault="timeout")
+    assert br._around(rows, 30, 2) == {"zeroed": {}, "missed": [28]}
+    assert br._around(rows, 70, 2) == {"zeroed": {71: "timeout"}, "missed": []}
+    by = br._by_offset(rows, [30, 70], 2)
+    assert by["-1"] == {"n": 2, "cycle_ms": 6.0, "pre_ms": 3.0, "pre_wait_ms": 1.0}
+    assert by["+1"]["n"] == 1 and by["+1"]["cycle_ms"] == 4.0  # the zeroed cycle 71 is not a clean one
+    assert by["-2"]["n"] == 1  # cycle 28 has no record
+    assert by["rest"] == {"n": 90, "cycle_ms": 4.0, "pre_ms": 2.0, "pre_wait_ms": 1.0}

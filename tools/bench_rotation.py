@@ -7,7 +7,9 @@ were zeroed (and by what) and which periods were missed (a skipped period has no
 the same cycles of the run without rotation beside them, so that what the host did to both runs
 is told apart from what a switch did.  Then the totals of both runs, ρ (the summary's tracking
 metric) of each, and the CPU share of key generation on each side: the generator process, the
-daemon's own rotation steps, the controller's work on key sets (KEYS_REPLY reports it).
+daemon's own rotation steps, the controller's work on key sets (KEYS_REPLY reports it).  Last,
+what a switch costs where nothing faults: the median busy time (and pre-evaluation) of the clean
+cycles at each offset from the switch cycles, against the clean cycles away from every switch.
 """
 from __future__ import annotations
 
@@ -46,6 +48,28 @@ def _around(rows: dict, k0: int, w: int) -> dict:
     return {"zeroed": zeroed, "missed": missed}
 
 
+PHASES = ("cycle_ms", "pre_ms", "pre_wait_ms")  # the log's columns the cost at a switch is read from (ms)
+
+
+def _by_offset(rows: dict, switch_cycles: list, w: int) -> dict:
+    """Median of each of `PHASES` over the clean cycles at each offset −w … +w from the switch
+    cycles, and ("rest") over the clean cycles more than w from every switch."""
+    from statistics import median
+
+    def clean(r):
+        return r is not None and not r.get("fault") and all(r.get(c) not in (None, "") for c in PHASES)
+
+    def medians(ks):
+        got = [rows[k] for k in ks if clean(rows.get(k))]
+        return {"n": len(got), **{c: (median(float(r[c]) for r in got) if got else None) for c in PHASES}}
+
+    near = {k for s in switch_cycles for k in range(s - w, s + w + 1)}
+    out = {"rest": medians(k for k in rows if k not in near)}
+    for off in range(-w, w + 1):
+        out[f"{off:+d}"] = medians(s + off for s in switch_cycles)
+    return out
+
+
 def main(args) -> int:
     from khe_stage.tools.run_cmd import run
 
@@ -73,6 +97,7 @@ def main(args) -> int:
         "cpu_share": {key: rot.get(key) for key in ("generator_cpu_s", "generator_startup_cpu_s", "generator_cpu_share", "daemon_rotation_cpu_s",
                                                    "daemon_rotation_cpu_share", "controller_keys_cpu_s", "controller_keys_cpu_share", "wall_s")},
         "late_switches": rot.get("late_switches"), "link": rot.get("link"),
+        "by_offset": _by_offset(rows_r, [s["cycle"] for s in switches], min(3, args.window)),
     }
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=1))
@@ -98,5 +123,9 @@ def main(args) -> int:
               f"({100 * c['generator_cpu_share']:.3f} % of a CPU; its start-up {c['generator_startup_cpu_s']:.3f} s besides), "
               f"daemon {c['daemon_rotation_cpu_s']:.3f} s ({100 * c['daemon_rotation_cpu_share']:.3f} %), "
               f"controller {c['controller_keys_cpu_s']:.3f} s ({100 * c['controller_keys_cpu_share']:.3f} %)")
+    print("clean cycles' medians (ms) by offset from the switch cycle K: " + "  ".join(PHASES))
+    for off, m in report["by_offset"].items():
+        cells = "  ".join("-" if m[c] is None else f"{m[c]:.3f}" for c in PHASES)
+        print(f"  {'K' + off if off != 'rest' else 'rest':>6} ({m['n']} cycles)  {cells}")
     print(f"report: {out / 'report.json'}", file=sys.stderr)
     return 0

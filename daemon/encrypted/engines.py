@@ -64,8 +64,8 @@ class ControllerEngine:
         finished = budget is None or len(todo) <= budget
         if not finished:
             todo = todo[: max(0, budget)]
-        for (i, j, t, vp), rnd in zip(todo, self.khe.randomizers(len(todo))):
-            self._prepared[i][j][t] = self.khe.prepare(vp, rnd)
+        for (i, j, t, _vp), prep in zip(todo, self.khe.prepare_many([vp for *_ijt, vp in todo])):
+            self._prepared[i][j][t] = prep
         return finished
 
     def verify_xi(self, enc_xi) -> list:
@@ -90,7 +90,7 @@ class ControllerEngine:
                     prep: Prepared | None = self._prepared[i][j][t]
                     self._prepared[i][j][t] = None  # a randomizer is used once
                     if prep is None or prep.source is not vp.c:
-                        prep = self.khe.prepare(vp, self.khe.randomizers(1)[0])
+                        prep = self.khe.prepare_many([vp])[0]
                     jobs.append((prep, vx))
                     slots.append((pair, t))
                 row.append(pair)

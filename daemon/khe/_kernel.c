@@ -1187,6 +1187,61 @@ fail_alloc:
     return out;
 }
 
+/* prepared(omegas, lefts) -> [(x0 g0^ω, x1 g1^ω, ε s^ω, π̂ ŝ^ω, T0 s̃0^ω, T1 s̃1^ω) mod p]: Eval's offline
+ * half, for each verified left operand (x0, x1, ε, π̂, T0, T1) and its own fresh ω.  The same values as
+ * `randomizers` followed by FastKHE.prepare's six products, without handing the six powers to Python
+ * and back (in Python ints those six products cost ~13 µs per Eval at 320 bits, a third of its
+ * randomizer's powers). */
+static PyObject *Group_prepared(Group *g, PyObject *args) {
+    if (!group_ready(g)) return NULL;
+    if (!g->have_bases) { PyErr_SetString(PyExc_RuntimeError, "this group was made without its bases"); return NULL; }
+    PyObject *omegas, *lefts;
+    if (!PyArg_ParseTuple(args, "OO", &omegas, &lefts)) return NULL;
+    PyObject *fw = snapshot(omegas, "omegas must be a sequence of ints");
+    if (!fw) return NULL;
+    PyObject *fl = snapshot(lefts, "lefts must be a sequence of 6-tuples");
+    if (!fl) { Py_DECREF(fw); return NULL; }
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fw);
+    if (PySequence_Fast_GET_SIZE(fl) != n) {
+        PyErr_SetString(PyExc_ValueError, "one left operand for each ω");
+        Py_DECREF(fw); Py_DECREF(fl);
+        return NULL;
+    }
+    Scratch s;
+    if (!scratch_init(&s, g)) { Py_DECREF(fw); Py_DECREF(fl); return NULL; }
+    unsigned char *buf = s.buf;
+    mpz_t left[NBASES];
+    for (int k = 0; k < NBASES; k++) mpz_init(left[k]);
+    PyObject *out = PyList_New(n);
+    if (!out) goto done;
+    static const char *const names[NBASES] = {"x0", "x1", "ε", "π̂", "T0", "T1"};
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *item = snapshot(PySequence_Fast_GET_ITEM(fl, i), "lefts must be a sequence of 6-tuples");
+        if (!item) { Py_CLEAR(out); goto done; }
+        int ok = PySequence_Fast_GET_SIZE(item) == NBASES;
+        if (!ok) PyErr_SetString(PyExc_ValueError, "a left operand is (x0, x1, ε, π̂, T0, T1)");
+        for (int k = 0; ok && k < NBASES; k++) ok = get_mpz_arg(g, left[k], PySequence_Fast_GET_ITEM(item, k), buf, names[k]);
+        Py_DECREF(item);
+        if (!ok || !get_mpz_arg(g, s.a, PySequence_Fast_GET_ITEM(fw, i), buf, "ω")) { Py_CLEAR(out); goto done; }
+        mpz_mod(s.a, s.a, g->q);
+        PyObject *t = PyTuple_New(NBASES);
+        if (!t) { Py_CLEAR(out); goto done; }
+        PyList_SET_ITEM(out, i, t);
+        for (int k = 0; k < NBASES; k++) {
+            fixed_base_pow(g, &s, &g->fb[k], s.b, s.a);
+            mpz_mul(s.b, s.b, left[k]); mpz_mod(s.b, s.b, g->p);
+            PyObject *v = py_from_mpz(s.b, buf, g->width);
+            if (!v) { Py_CLEAR(out); goto done; }
+            PyTuple_SET_ITEM(t, k, v);
+        }
+    }
+done:
+    for (int k = 0; k < NBASES; k++) mpz_clear(left[k]);
+    scratch_free(&s);
+    Py_DECREF(fw); Py_DECREF(fl);
+    return out;
+}
+
 /* pow_fixed(k, e) -> bases[k]^(e mod q), for tests of the tables. */
 static PyObject *Group_pow_fixed(Group *g, PyObject *args) {
     if (!group_ready(g)) return NULL;
@@ -1580,6 +1635,7 @@ static PyObject *Group_get_arith(Group *g, void *closure) {
 
 static PyMethodDef Group_methods[] = {
     {"randomizers", (PyCFunction)Group_randomizers, METH_O, "randomizers(omegas) -> [(g0^ω, g1^ω, s^ω, ŝ^ω, s̃0^ω, s̃1^ω)]"},
+    {"prepared", (PyCFunction)Group_prepared, METH_VARARGS, "prepared(omegas, lefts) -> [left_k · base_k^ω mod p for k < 6]: Eval's offline half"},
     {"pow_fixed", (PyCFunction)Group_pow_fixed, METH_VARARGS, "pow_fixed(k, e) -> bases[k]^(e mod q)"},
     {"enc", (PyCFunction)(void (*)(void))Group_enc, METH_FASTCALL, "enc(m, r0, r1, rs, rs_hat, rt0, omega) -> (ε, η)"},
     {"verify", (PyCFunction)Group_verify, METH_VARARGS, "verify(cts, k̃00, k̃01, k̃10, k̃11) -> [(T0, T1) or None]"},

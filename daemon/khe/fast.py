@@ -220,6 +220,12 @@ class FastKHE:
             left.t1 * rnd.rt1 % p,
         )
 
+    def prepare_many(self, lefts: Sequence[Verified], omegas: Sequence[int] | None = None) -> list[Prepared]:
+        """`prepare` for each left operand with a fresh randomizer of its own (or of the given ω,
+        for equality tests).  The compiled kernel does the powers and products in one call."""
+        rnds = self.randomizers(len(lefts)) if omegas is None else [self.randomizer_from_omega(w) for w in omegas]
+        return [self.prepare(v, r) for v, r in zip(lefts, rnds)]
+
     def eval_prepared(self, prep: Prepared, right: Verified) -> Ciphertext:
         """Online half of Eval: the product ciphertext with a fresh tag (one exponentiation)."""
         p = self.p

@@ -188,6 +188,13 @@ class KernelKHE(FastKHE):
         return Prepared(c, int(c.x0) * int(rnd.r0) % p, int(c.x1) * int(rnd.r1) % p, int(c.eps) * int(rnd.rs) % p,
                         int(c.pi_hat) * int(rnd.rs_hat) % p, int(left.t0) * int(rnd.rt0) % p, int(left.t1) * int(rnd.rt1) % p)
 
+    def prepare_many(self, lefts: Sequence[Verified], omegas: Sequence[int] | None = None) -> list[Prepared]:
+        if not lefts:
+            return []
+        ws = [secrets.randbelow(self._q_int) for _ in lefts] if omegas is None else list(omegas)
+        folded = self._group.prepared(ws, [(v.c.x0, v.c.x1, v.c.eps, v.c.pi_hat, v.t0, v.t1) for v in lefts])
+        return [Prepared(v.c, *f) for v, f in zip(lefts, folded)]
+
     def eval_prepared(self, prep: Prepared, right: Verified) -> Ciphertext:
         c = right.c
         return Ciphertext(*self._group.eval(prep.x0, prep.x1, prep.eps, prep.pi_hat, prep.t0, prep.t1,
