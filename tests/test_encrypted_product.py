@@ -244,3 +244,45 @@ def test_by_column_a_falsified_xi_is_named_from_its_own_part_on(paper_setup):
     named = sorted((i, 4, 1) for i in range(1, 7))
     assert lists[:3] == [[], [], []] and lists[3:] == [named] * 3
     assert all(v is None for v in acc.values())  # every row has a product of column 4 in it
+
+
+@settings(max_examples=25, deadline=None)
+@given(data=st.data())
+def test_the_loops_dec_plus_is_the_oracles_on_every_kind_of_failure(paper_setup, data):
+    # The plant's Dec+ (sum_row written out for the loop) against the oracle's, whole results
+    # compared: values, exact sums, plaintexts and every ⊥ in order, with ⊥ from Eval, ⊥ from Dec,
+    # a sign component that decodes to neither 1, 2 nor 4, and column subsets.
+    from khe_stage.daemon.khe.types import BOTTOM
+
+    pk, skd, skh, enc_phi = paper_setup
+    xi = data.draw(st.lists(st.floats(min_value=-1.0, max_value=1.0, allow_nan=False), min_size=7, max_size=7))
+    _, _, psi, _, plant = run_fast(pk, skd, skh, enc_phi, xi)
+    cols = sorted(data.draw(st.sets(st.integers(0, 6), min_size=1, max_size=7)))
+    rows = sorted(data.draw(st.sets(st.integers(0, 5), min_size=1, max_size=6)))
+    sign_of_8 = T.enc(pk, pow(8, 1, pk.p) if pow(8, (pk.p - 1) // 2, pk.p) == 1 else pk.p - 8)  # |ζ| = 8: a decoding failure
+    part = {}
+    for i in rows:
+        row = []
+        for j in cols:
+            pair = list(psi[i][j])
+            for t in range(2):
+                kind = data.draw(st.sampled_from(["ok"] * 6 + ["eval", "dec", "decode"]))
+                if kind == "eval":
+                    pair[t] = BOTTOM
+                elif kind == "dec":
+                    pair[t] = pair[t]._replace(eta=bytes(32))
+                elif kind == "decode" and t == 0:
+                    pair[t] = sign_of_8
+            row.append(tuple(pair))
+        part[i] = row
+    got = plant.dec_plus(part, cols)
+    full = [[(BOTTOM, BOTTOM)] * 7 for _ in range(6)]
+    for i in rows:
+        for q, j in enumerate(cols):
+            full[i][j] = part[i][q]
+    want = matrix.dec_plus_textbook(pk, skd, [[full[i][j] for j in cols] for i in range(6)], GP * GX, rows=rows)
+    relabel = {q + 1: j + 1 for q, j in enumerate(cols)}  # the oracle numbers the given columns 1, 2, …
+    assert got.bottoms == [(i, relabel[j], t, w) for i, j, t, w in want.bottoms]
+    assert got.values == want.values and got.acc == want.acc
+    assert got.plains == {(i, j, t): BOTTOM if part[i][q][t] is BOTTOM else T.dec(pk, skd, part[i][q][t])
+                          for i in rows for q, j in enumerate(cols) for t in range(2)}

@@ -225,12 +225,16 @@ def test_driver_errors_give_zero_current_and_are_recorded(tmp_path, keyset):
     from khe_stage.drivers.sim import SimDriver
 
     class FlakyDriver(SimDriver):
-        """Fails its reads for 20 cycles, then its writes of non-zero current for 20 more."""
+        """Fails its reads for 20 cycles, then its writes of non-zero current for 20 more, and ends
+        the run 50 reads later (counted in reads, not seconds: a slow host skips periods)."""
 
         reads = 0
+        enough = None
 
         def read_position_m(self):
             FlakyDriver.reads += 1
+            if FlakyDriver.reads == 170:
+                FlakyDriver.enough()
             if 60 <= FlakyDriver.reads < 80:
                 raise DriverError("encoder board not answering")
             return super().read_position_m()
@@ -245,9 +249,10 @@ def test_driver_errors_give_zero_current_and_are_recorded(tmp_path, keyset):
     ctl = start_controller(tmp_path, cfg_path)
     try:
         loop, log = make_plant_loop(cfg, tmp_path / "log.csv", driver=FlakyDriver.from_config(cfg.driver))
+        FlakyDriver.enough = loop.stop
         try:
             with loop.driver:
-                loop.run(1.6)
+                loop.run(20.0)  # an upper bound: the driver stops it
         finally:
             log.close()
     finally:
@@ -260,6 +265,7 @@ def test_driver_errors_give_zero_current_and_are_recorded(tmp_path, keyset):
     assert loop.driver.last_current_a == 0.0  # the base class wrote 0 A after each failed write
     # and the loop carried on: after the last driver fault no other, and clean cycles again (a busy
     # host may time out many; only some of the rows after are asked to be clean)
+    assert loop.stopped_by == "a stop request" and FlakyDriver.reads == 170
     after = rows[rows.index(bad[-1]) + 1:]
     assert after and not [r for r in after if r["fault"].startswith("driver")]
     assert any(not r["fault"] for r in after)

@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Sequence
 
 from khe_stage.daemon.encrypted import encoder
-from khe_stage.daemon.encrypted.matrix import DecPlusResult, EncryptedMatrix, sum_row
+from khe_stage.daemon.encrypted.matrix import DecPlusResult, EncryptedMatrix
 from khe_stage.daemon.khe import kernel
 from khe_stage.daemon.khe.fast import Prepared
 from khe_stage.daemon.khe.types import BOTTOM, HomomorphicKey, DecryptionKey, PublicKey
@@ -190,23 +190,39 @@ class PlantCrypto:
     def dec_plus(self, rows: dict, cols=None) -> DecPlusResult:
         """Dec+ of {i: [(ct1, ct2) or ⊥ each, over the columns ``cols`` (default all)]}:
         one batched Dec for all given rows.  Partial sums over column subsets add exactly
-        (`DecPlusResult.acc`)."""
-        flat = []
+        (`DecPlusResult.acc`).
+
+        The oracle's `matrix.sum_row`, written out for the loop: it runs for every reply part,
+        and its generic form (a generator and a `Where` pair per product, a call per row) was
+        ~0.1 ms of Python per 12-ciphertext part.  tests/test_encrypted_product.py proves the
+        two equal, ⊥ and decoding failures included."""
         order = list(rows)
-        for i in order:
-            for pair in rows[i]:
-                for c in pair:
-                    flat.append(c)
-        plains = self.khe.dec_many([c if c is not BOTTOM else None for c in flat])
+        flat = [None if c is BOTTOM else c for i in order for pair in rows[i] for c in pair]
+        plains = self.khe.dec_many(flat)
         result = DecPlusResult()
+        put, bottoms = result.plains.__setitem__, result.bottoms
+        p, num, den = self.pk.p, self.gamma_psi.numerator, self.gamma_psi.denominator
         k = 0
         for i in order:
-            ps, where = [], []
-            for q, pair in enumerate(rows[i]):
+            acc, failed = 0, False
+            for q, (c1, c2) in enumerate(rows[i]):
                 j = q if cols is None else cols[q]
-                result.plains[(i, j, 0)], result.plains[(i, j, 1)] = plains[k], plains[k + 1]
-                ps.append((plains[k], plains[k + 1]))
-                where.append(tuple(Where.EVAL if c is BOTTOM else Where.DEC for c in pair))
+                m1, m2 = plains[k], plains[k + 1]
                 k += 2
-            sum_row(self.pk, self.gamma_psi, ps, i, result, where, cols)
+                put((i, j, 0), m1)
+                put((i, j, 1), m2)
+                if m1 is BOTTOM or m2 is BOTTOM:
+                    failed = True
+                    if m1 is BOTTOM:
+                        bottoms.append((i + 1, j + 1, 1, Where.EVAL if c1 is BOTTOM else Where.DEC))
+                    if m2 is BOTTOM:
+                        bottoms.append((i + 1, j + 1, 2, Where.EVAL if c2 is BOTTOM else Where.DEC))
+                    continue
+                try:
+                    acc += encoder.signed_magnitude(int(m1), int(m2), p)
+                except encoder.DecodeError:
+                    failed = True
+                    bottoms.append((i + 1, j + 1, 1, Where.DECODE))
+            result.acc[i] = None if failed else acc
+            result.values[i] = None if failed else acc * den / num
         return result
