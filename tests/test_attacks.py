@@ -138,7 +138,12 @@ def test_case1_with_detection_ignored_degrades_but_stays_stable(tmp_path, keyset
     answered = [r for r in during if not r["fault"]]
     assert answered and all(r["ignored"] == "1" and float(r["u_a"]) != 0.0 for r in answered)
     measured = [float(r["e_m"]) for r in rows if r["e_m"] != "nan"]
-    assert abs(measured[-1]) < 0.01  # still tracks, if worse
+    assert max(abs(e) for e in measured) < 0.05  # no run-away (case 2 grows 20× and trips the bounds)
+    # Still tracks, if worse: measurable only where the loop actuated.  On a host slowed to a
+    # third of its speed 72 % of the cycles timed out and the stage stood still (0.017 m short).
+    last = window(rows, 2.0, 3.0)
+    if sum(1 for r in last if not r["fault"]) >= 0.8 * len(last):
+        assert abs(measured[-1]) < 0.01
 
 
 def test_every_component_and_several_lambdas_is_detected_and_named(keyset):

@@ -824,8 +824,13 @@ def test_closed_loop_over_sync_pdos(make, sign, runaway):
     cw = [0x06, 0x07] + [0x0F] * 150
     prev = None
     for c in cw:
-        m.network.sync.transmit()
-        assert tp.wait_for_reception(1.0) is not None
+        # canopen's wait_for_reception waits for the *next* TPDO: one that comes between the SYNC
+        # and the call is missed (seen beside two CPU-bound processes).  Holding its condition
+        # across the SYNC leaves no such gap: the reception's notify waits for our wait.
+        with tp.receive_condition:
+            tp.is_received = False
+            m.network.sync.transmit()
+            assert tp.receive_condition.wait_for(lambda: tp.is_received, 1.0)
         pos = tp[0x6064].raw
         vel = 0 if prev is None else (pos - prev) / 0.01
         prev = pos

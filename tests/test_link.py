@@ -115,12 +115,26 @@ def test_the_loop_runs_over_tcp(tmp_path, keyset):
     cfg_path = write_config(tmp_path, keyset=keyset, transport={"address": f"tcp:127.0.0.1:{port}"})
     ctl = start_controller(tmp_path, cfg_path)
     try:
-        summary = _run_daemon(cfg_path, 1.5)
+        # The run ends after 30 cycles answered in time, however long a slow host takes to answer
+        # them (beside two CPU-bound processes, on a slowed host, 20 of 89 cycles in 1.5 s).
+        loop, _ = make_plant_loop(config.load(cfg_path), None)
+        answered, record = [], loop._record
+
+        def counting(rec):
+            record(rec)
+            if not rec.faults:
+                answered.append(rec.latency_ms)
+                if len(answered) == 30:
+                    loop.stop()
+
+        loop._record = counting
+        with loop.driver:
+            summary = loop.run(30.0)  # an upper bound
     finally:
         ctl.stop()
-    # the replies arrive (every part within its deadline in most cycles), not how fast
-    assert summary["cycles"] - summary["zeroed_cycles"] >= 30
-    assert summary["latency_ms"]["p50"] < 6.0  # the u row came back before its 6 ms deadline
+    # the replies arrive over TCP and are actuated: a clean cycle wrote from its u row
+    assert len(answered) == 30 and summary["interrupted"] == "a stop request"
+    assert summary["cycles"] - summary["zeroed_cycles"] >= 30 and all(v > 0 for v in answered)
 
 
 def test_tcp_sockets_have_nodelay_and_keepalive_on_both_ends():
