@@ -171,21 +171,22 @@ def test_every_component_and_several_lambdas_is_detected_and_named(keyset):
 
 def test_signal_falsification_on_the_wire_xi_by_eval_psi_by_dec(tmp_path, keyset):
     cfg = write_config(tmp_path, keyset=keyset, reference=HOLD)
-    rules = [{"kind": "xi_eps", "component": [7, 2], "lam": 4, "t0_s": 1.0, "t1_s": 1.1},
-             {"kind": "psi_eps", "component": [6, 7, 1], "lam": 4, "t0_s": 1.5, "t1_s": 1.6}]
-    summary, rows, proxy = run(cfg, tmp_path, 2.0, mitm_rules=rules)
+    # 30 attacked cycles each: on a slowed host all 10 of an earlier 0.1 s window timed out.
+    rules = [{"kind": "xi_eps", "component": [7, 2], "lam": 4, "t0_s": 1.0, "t1_s": 1.3},
+             {"kind": "psi_eps", "component": [6, 7, 1], "lam": 4, "t0_s": 1.5, "t1_s": 1.8}]
+    summary, rows, proxy = run(cfg, tmp_path, 2.2, mitm_rules=rules)
     # Every attacked cycle writes 0 A; each one that got its reply names exactly the right
     # components (a cycle lost to a timeout on this shared machine names none, and is 0 A too).
-    xi_hits = window(rows, 1.0, 1.1)
+    xi_hits = window(rows, 1.0, 1.3)
     assert all(float(r["u_a"]) == 0.0 for r in xi_hits)
     named = [r for r in xi_hits if not r["fault"].startswith(("timeout", "lost"))]
     assert named and all(set(r["bottoms"].split()) == {f"{i}.7.2@eval" for i in range(1, 7)} for r in named)
-    psi_hits = window(rows, 1.5, 1.6)
+    psi_hits = window(rows, 1.5, 1.8)
     assert all(float(r["u_a"]) == 0.0 for r in psi_hits)
     named = [r for r in psi_hits if not r["fault"].startswith(("timeout", "lost"))]
     assert named and all(r["bottoms"] == "6.7.1@dec" for r in named), [(r["k"], r["fault"], r["bottoms"]) for r in psi_hits]
     assert {d["where"] for d in summary["detections"]} == {"eval", "dec"}
-    assert not any(r["bottoms"] for r in window(rows, 0, 1.0) + window(rows, 1.1, 1.5) + window(rows, 1.6, 2.0))  # no false ⊥
+    assert not any(r["bottoms"] for r in window(rows, 0, 1.0) + window(rows, 1.3, 1.5) + window(rows, 1.8, 2.2))  # no false ⊥
 
 
 def test_dropped_replies_give_zero_current(tmp_path, keyset):
@@ -198,11 +199,11 @@ def test_dropped_replies_give_zero_current(tmp_path, keyset):
 def test_replay_and_substitution_pass_khe_but_not_the_consistency_check(tmp_path, keyset):
     # Without the check: a replayed reply and a substituted Φ component go unnoticed by KHE.
     ref = {"profile": "steps", "steps": [[0.0, 0.0], [0.5, 0.03]]}
-    # Windows of 10 cycles: a busy host times some cycles out, and a timed-out cycle shows nothing.
-    replay = [{"kind": "replay", "source_cycle": 60, "t0_s": 1.0, "t1_s": 1.1},
+    # Windows of 20 cycles: a busy host times some cycles out, and a timed-out cycle shows nothing.
+    replay = [{"kind": "replay", "source_cycle": 60, "t0_s": 1.0, "t1_s": 1.2},
               # a fresh, validly tagged Enc(ȳ²) of another position, made with the public key alone
-              {"kind": "xi_replace", "component": [7, 2], "value": 0.5, "gamma_xi": 1e16, "t0_s": 0.7, "t1_s": 0.8}]
-    substitute = {"cmd": "substitute", "component": [6, 7, 2], "value": -30.0, "gamma_phi": 1e15, "t0_s": 1.5, "t1_s": 1.6, "Ts": 0.01}
+              {"kind": "xi_replace", "component": [7, 2], "value": 0.5, "gamma_xi": 1e16, "t0_s": 0.6, "t1_s": 0.8}]
+    substitute = {"cmd": "substitute", "component": [6, 7, 2], "value": -30.0, "gamma_phi": 1e15, "t0_s": 1.5, "t1_s": 1.7, "Ts": 0.01}
     plain_dir = tmp_path / "plain"
     plain_dir.mkdir()
     cfg = write_config(plain_dir, keyset=keyset, reference=ref)
@@ -217,10 +218,10 @@ def test_replay_and_substitution_pass_khe_but_not_the_consistency_check(tmp_path
         answered = [r for r in rs if not r["fault"].startswith(("timeout", "lost"))]  # a timeout is 0 A anyway
         return rs and all(float(r["u_a"]) == 0.0 for r in rs) and answered and all(test(r) for r in answered)
 
-    assert caught(window(rows, 0.7, 0.8), lambda r: r["fault"] == "consistency" and ".7.2@consistency" in r["bottoms"])
-    assert caught(window(rows, 1.0, 1.1), lambda r: r["fault"] == "consistency")
-    assert caught(window(rows, 1.5, 1.6), lambda r: "6.7.2@consistency" in r["bottoms"])
-    assert not any(r["fault"] == "consistency" or r["bottoms"] for r in window(rows, 0.1, 0.7) + window(rows, 0.85, 1.0) + window(rows, 1.65, 2.0))
+    assert caught(window(rows, 0.6, 0.8), lambda r: r["fault"] == "consistency" and ".7.2@consistency" in r["bottoms"])
+    assert caught(window(rows, 1.0, 1.2), lambda r: r["fault"] == "consistency")
+    assert caught(window(rows, 1.5, 1.7), lambda r: "6.7.2@consistency" in r["bottoms"])
+    assert not any(r["fault"] == "consistency" or r["bottoms"] for r in window(rows, 0.1, 0.6) + window(rows, 0.85, 1.0) + window(rows, 1.75, 2.0))
 
 
 def test_attack_free_soak_has_no_false_detection(keyset):
