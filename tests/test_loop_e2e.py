@@ -15,6 +15,7 @@ from helpers import assert_run_completed, rows_of, start_controller, write_confi
 from khe_stage.daemon.ops import config
 from khe_stage.daemon.net import protocol
 from khe_stage.daemon.encrypted.engines import PlantCrypto
+from khe_stage.daemon.khe import kernel
 from khe_stage.daemon.khe.keyfiles import load_decryption_key, load_public_key
 from khe_stage.daemon.plant.service import make_plant_loop
 from khe_stage.tools.mitm import Mitm
@@ -42,6 +43,11 @@ def test_clean_10_s_run_end_to_end(tmp_path):
     assert summary["rho"] < 2.5e-2
     for key in ("p50", "p99", "max"):
         assert summary["latency_ms"][key] > 0 and summary["cycle_ms"][key] > 0
+    # The summary names the products the key length got, "auto" made definite (issue 26: a
+    # benchmark at 320 bits must say it ran MULX, not the lanes).
+    pk = load_public_key(tmp_path / "keys/pk.json")
+    assert summary["key_bits"] == pk.bits and summary["arith"] == kernel.make(pk).arith
+    assert summary["arith"] in (("ifma", "mulx", "mpn") if kernel.compiled_available() else ("gmpy2",))
     # the controller process never saw the decryption key
     ctl = (out / "controller.yaml").read_text()
     assert "skd.json" not in ctl

@@ -97,6 +97,7 @@ class ControllerServer:
             choice = kernel_choice(cfg)
             log.info("KHE kernel: %s", kernel.name(choice))
         self.engine = self._base_engine = keyset.engine(choice)
+        log.info("KHE products at %d bits: %s", self.pk.bits, self.engine.khe.arith)
         self.choice = choice
         self.rotate_peer_uid = cfg.keys.rotate_peer_uid
         self._epochs: dict = {}  # rotation, per connection: epoch -> (switch cycle, engine, fingerprint)

@@ -160,6 +160,7 @@ class PlantCrypto:
         self.pk, self.skd = pk, skd
         self.khe = kernel.make(pk, skd=skd, choice=choice)
         self.kernel_name = kernel.name(choice)  # for the run's summary
+        self.arith = self.khe.arith  # which products this key length gets: "auto" made definite
         self.gamma_xi = encoder.as_gain(gamma_xi)
         self.gamma_psi = encoder.as_gain(gamma_phi) * self.gamma_xi
         self.n_xi = n_xi

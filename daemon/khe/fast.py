@@ -88,6 +88,7 @@ class FastKHE:
     """Enc / Eval / Dec of one key set.  Give ``skh`` for Eval, ``skd`` for Dec (it implies skh)."""
 
     batch_width = 1  # ciphertexts a batched call computes at once (the IFMA lanes: 8)
+    arith = "gmpy2"  # the products this key set gets (KernelKHE: "ifma", "mulx" or "mpn"); in a run's summary
 
     def __init__(self, pk: PublicKey, skh: HomomorphicKey | None = None, skd: DecryptionKey | None = None):
         self.pk = pk

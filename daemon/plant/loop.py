@@ -769,7 +769,8 @@ class PlantLoop:
         steal = {}
         if self._host_steal is not None:  # how quiet the host was (realtime.host_steal_s)
             steal = {"host_steal_s": self._host_steal[0], "host_steal_fraction": self._host_steal[0] / self._host_steal[1]}
-        s = self.stats.summary(extra={"realtime": rt, "key_bits": self.crypto.pk.bits, "kernel": self.crypto.kernel_name, "controller": self.design.kind,
+        s = self.stats.summary(extra={"realtime": rt, "key_bits": self.crypto.pk.bits, "kernel": self.crypto.kernel_name,
+                                      "arith": self.crypto.arith, "controller": self.design.kind,
                                       "interrupted": self._interrupted, "link_up_at_end": self._link_up_at_end,
                                       "last_connect_error": self.last_connect_cause, **steal,
                                       **({"rotation": self.rotation.summary()} if self.rotation is not None else {}), **extra})

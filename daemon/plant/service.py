@@ -105,6 +105,7 @@ def make_plant_loop(cfg: Config, log_path=None, metrics=None, notifier=None, dri
     if cfg.daemon.realtime.gc_freeze:
         gc.collect()  # the full collection before the driver opens (realtime.freeze_gc)
     crypto = PlantCrypto(pk, skd, cfg.crypto.gamma_phi, cfg.crypto.gamma_xi, design.Phi.shape[1], choice=choice)
+    log.info("KHE products at %d bits: %s", pk.bits, crypto.arith)
     loop = PlantLoop(cfg.daemon, cfg.controller.Ts, driver, crypto, design, Reference.from_config(cfg.reference), bounds,
                      cfg.crypto.u_bound_amperes, link, cyclelog=cyclelog, metrics=metrics, notifier=notifier,
                      consistency=consistency, clock=clock, detection=detection)

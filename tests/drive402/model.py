@@ -10,12 +10,11 @@ Times are ``time.monotonic()`` seconds throughout (records and accessors).
 """
 from __future__ import annotations
 
-import dataclasses
 import random
 import struct
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
 import can

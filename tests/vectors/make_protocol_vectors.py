@@ -13,7 +13,6 @@ checks the codec, the digest and a live controller against the file.
 import json
 import struct
 import sys
-from fractions import Fraction
 from pathlib import Path
 
 from khe_stage.daemon.encrypted import encoder
