@@ -150,3 +150,30 @@ def test_bench_without_a_measured_overhead_says_its_answer_is_an_upper_bound(tmp
     r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "bench", "--bits", "40", "--trials", "2", "--loop-summary", str(bad)],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "cycle_ms" in r.stderr
+
+
+def test_bench_measures_the_products_asked_for():
+    # --arith as crypto.arith takes it: "mulx" at 130 bits (three limbs) even where the lanes would
+    # apply, "mpn" anywhere; the JSON says which products ran
+    from khe_stage.daemon.khe import kernel
+
+    for asked in ("mulx", "mpn"):
+        r = json.loads(run("--bits", "130", "--trials", "2", "--reference-trials", "1", "--json", "--arith", asked).stdout)
+        if not kernel.compiled_available():
+            assert r["arith"] == "gmpy2"
+        else:
+            assert r["arith"] == (asked if asked == "mpn" or kernel._kernel.MULX else "mpn")
+            assert f"crypto.arith: {asked}" in r["kernel"]
+
+
+def test_bench_refuses_a_loop_summary_whose_products_differ_from_its_own(tmp_path):
+    # A run's overhead is its cycle minus the plant's crypto as the run did it: a run on other
+    # products than the bench's (the summary's "arith") is refused, before the sweep, saying so.
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps({"key_bits": 48, "period_s": 0.01, "arith": "mulx",  # never at one limb
+                                   "cycle_ms": {"p50": 8.0, "p99": 9.0, "max": 9.5}}))
+    r = subprocess.run([sys.executable, "-m", "khe_stage.tools.cli", "bench", "--bits", "40:56:16", "--trials", "2",
+                        "--reference-trials", "1", "--json", "--loop-summary", str(summary)], capture_output=True, text=True)
+    assert r.returncode == 2 and r.stdout == ""
+    assert "the run's products at 48 bits were mulx" in r.stderr and "give --arith" in r.stderr
+    assert "40 bits" not in r.stderr  # refused after measuring the run's length, not after the sweep

@@ -428,8 +428,12 @@ def test_batches_on_the_lanes_equal_pow_and_the_scalar_path(lane_groups, data):
 def test_mulx_width_groups_use_the_product_asked_for(mulx_width_groups):
     for _p, _bases, groups in mulx_width_groups:
         assert {a: g.arith for a, g in groups.items()} == {a: a for a in groups}
-    for p in (2**257 - 93, 2**383 - 187):  # five and six limbs, past the lanes: MULX by default where the CPU has it
-        assert kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8).arith == ("mulx" if kernel._kernel.MULX else "mpn")
+    # five and six limbs: MULX by default where the CPU has it, except where the lanes still apply
+    # (257 and 258 bits are five limbs of 64 bits but fit the lanes: an IFMA host gave ifma here)
+    for p in (2**257 - 93, 2**320 - 197, 2**383 - 187):
+        lanes = kernel._kernel.IFMA and p.bit_length() <= 258
+        want = "ifma" if lanes else ("mulx" if kernel._kernel.MULX else "mpn")
+        assert kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8).arith == want, p.bit_length()
     for p in (T.gen(64)[0].p, 2**384 + 231):  # one limb, seven limbs: the general path only (and the lanes)
         assert kernel._kernel.Group(p, None, GAMMA_DOMAIN, F_DOMAIN, 8, arith="mpn").arith == "mpn"
         lanes = kernel._kernel.IFMA and p.bit_length() <= 258

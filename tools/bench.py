@@ -154,8 +154,9 @@ def gains_for(q: int) -> tuple[int, int]:
     raise matrix.OverflowRisk(f"no quantization gain fits a {q.bit_length() + 1}-bit key")
 
 
-def bench_bits(bits: int, trials: int, progress=None, reference_trials: int | None = None) -> dict:
-    """One key length, trial by trial: `optimized` (the kernel in use) on every trial; the
+def bench_bits(bits: int, trials: int, progress=None, reference_trials: int | None = None, arith: str = "auto") -> dict:
+    """One key length, trial by trial: `optimized` (the kernel in use, its products ``arith`` as
+    crypto.arith takes it) on every trial; the
     reference implementations (the textbook oracle, its gmpy2 twin, the pure and the α-less
     optimised paths) interleaved with it on ``reference_trials`` trials spread evenly (default:
     all), and wherever a trial's ξ has no oracle answer yet."""
@@ -167,7 +168,8 @@ def bench_bits(bits: int, trials: int, progress=None, reference_trials: int | No
     enc_phi_m = [[tuple(type(c)(*(mpz(v) for v in c[:4]), c[4]) for c in pair) for pair in row] for row in enc_phi.cts]
     gamma_psi = gamma_phi * gamma_xi
     sides = {
-        "optimized": (engines.PlantCrypto(pk, skd, gamma_phi, gamma_xi, N), engines.ControllerEngine(pk, skh, enc_phi)),
+        "optimized": (engines.PlantCrypto(pk, skd, gamma_phi, gamma_xi, N, choice=kernel.Choice(arith=arith)),
+                      engines.ControllerEngine(pk, skh, enc_phi, choice=kernel.Choice(arith=arith))),
         "optimized_gmpy2": (engines.PlantCrypto(pk, skd, gamma_phi, gamma_xi, N, choice=kernel.GMPY2),
                             engines.ControllerEngine(pk, skh, enc_phi, choice=kernel.GMPY2)),
         "optimized_no_alpha": (engines.PlantCrypto(pk, dataclasses.replace(skd, alpha=None), gamma_phi, gamma_xi, N, choice=kernel.GMPY2),
@@ -206,8 +208,8 @@ def bench_bits(bits: int, trials: int, progress=None, reference_trials: int | No
             progress(f"  {bits} bits: {k + 1}/{trials} trials")
     exp_us = 1e6 * statistics.median(exp_s)
     out = {"bits": bits, "trials": trials, "reference_trials": len(samples["textbook"]["total_ms"]),
-           "gamma_phi": gamma_phi, "gamma_xi": gamma_xi, "kernel": kernel.name(),
-           "arith": getattr(sides["optimized"][0].khe, "arith", "gmpy2"),  # the Montgomery product at this length
+           "gamma_phi": gamma_phi, "gamma_xi": gamma_xi, "kernel": kernel.name(kernel.Choice(arith=arith)),
+           "arith": sides["optimized"][0].arith,  # the Montgomery product at this length
            "exp_us": exp_us, "floor_exps": dict(FLOOR_EXPS), "floor": FLOOR_TEXT}
     for name, s in samples.items():
         out[name] = {key: _stats(v) for key, v in s.items() if not key.startswith(("plant_", "controller_"))}
@@ -333,6 +335,17 @@ def fit_sentence(results: list[dict], best: dict | None) -> str:
             f"measured lengths {', '.join(str(r['bits']) for r in results)})")
 
 
+def _check_products(path: str, summary: dict, at: dict) -> dict:
+    """``at`` (the bench at the run's key length), if it got the products the run got.  The overhead
+    is the run's cycle minus the plant's crypto *as the run did it*: the lanes' crypto set against a
+    MULX run's cycle would count their difference as the loop's.  Checked as soon as that length is
+    measured, so that a mismatch does not cost the whole sweep first."""
+    if summary.get("arith", at["arith"]) != at["arith"]:
+        raise UserError(f"--loop-summary {path}: the run's products at {at['bits']} bits were {summary['arith']}, "
+                        f"this bench's are {at['arith']}; give --arith as the run's crypto.arith")
+    return at
+
+
 def add_arguments(p) -> None:
     p.add_argument("--bits", default="120", help="a key length or a range start:stop:step (e.g. 40:200:20)")
     p.add_argument("--trials", type=int, default=1000)
@@ -340,6 +353,9 @@ def add_arguments(p) -> None:
                    help="how many of the trials also run the reference implementations, the textbook oracle among them (default 20; at least the first 7, one per distinct ξ)")
     p.add_argument("--json", action="store_true", help="print one JSON object (a list for a range)")
     p.add_argument("--plot", help="draw the four panels to this PNG file (needs matplotlib)")
+    p.add_argument("--arith", choices=kernel.ARITHS, default="auto",
+                   help="the compiled kernel's products, as crypto.arith takes them (default auto; e.g. mulx to "
+                        "measure without the AVX-512 lanes on a CPU that has them)")
     over = p.add_mutually_exclusive_group()
     over.add_argument("--loop-summary", metavar="PATH",
                       help="a run's summary.json: the loop's overhead is its cycle_ms p50 minus the plant's per-period crypto "
@@ -351,7 +367,7 @@ def add_arguments(p) -> None:
 def main(args) -> int:
     bit_list = parse_bits(args.bits)
     progress = (lambda msg: print(msg, file=sys.stderr, flush=True)) if len(bit_list) > 1 or args.trials >= 200 else None
-    print(f"kernel: {kernel.name()}", file=sys.stderr)
+    print(f"kernel: {kernel.name(kernel.Choice(arith=args.arith))}", file=sys.stderr)
     summary = None
     if args.loop_summary:
         try:
@@ -369,19 +385,20 @@ def main(args) -> int:
             raise UserError(f"--loop-summary {args.loop_summary}: the run zeroed {zeroed} of {cycles} cycles, so its cycle "
                             "time is its deadlines', not its work's; give a run at a key length the loop keeps "
                             f"(at most {100 * MAX_ZEROED_FRACTION:g} % zeroed)")
-    results = []
+    run_bits = int(summary["key_bits"]) if summary is not None else None
+    results, at = [], None
+    if run_bits is not None and run_bits not in bit_list:  # the run's length, for its overhead alone; first, as below
+        if progress:
+            progress(f"key length {run_bits} bits (the run's, for its overhead)")
+        at = _check_products(args.loop_summary, summary, bench_bits(run_bits, args.trials, progress, args.reference_trials, args.arith))
     for bits in bit_list:
         if progress:
             progress(f"key length {bits} bits ({len(results) + 1}/{len(bit_list)})")
-        results.append(bench_bits(bits, args.trials, progress, args.reference_trials))
+        results.append(bench_bits(bits, args.trials, progress, args.reference_trials, args.arith))
+        if bits == run_bits:
+            at = _check_products(args.loop_summary, summary, results[-1])
     period_ms, overhead_ms, overhead_from = 1e3 * PERIOD_S, 0.0, ""
     if summary is not None:
-        run_bits = int(summary["key_bits"])
-        at = next((r for r in results if r["bits"] == run_bits), None)
-        if at is None:  # the run's length is not among --bits: measure it for the overhead alone
-            if progress:
-                progress(f"key length {run_bits} bits (the run's, for its overhead)")
-            at = bench_bits(run_bits, args.trials, progress, args.reference_trials)
         overhead_ms = loop_overhead(summary, at["optimized"]["plant"]["per_period_ms"])
         if overhead_ms < 0:
             raise UserError(f"--loop-summary {args.loop_summary}: its cycle p50 {summary['cycle_ms']['p50']:.2f} ms is below the "
